@@ -11,11 +11,22 @@ the missed ticks and the step cost of the loop running
 * both runtimes' whole ticks (``OpRuntime.tick`` + ``TopRuntime.tick``: link service,
   sealing, station, simulated side, bookkeeping; no log) connected over loopback in one
   loop, i.e. the sum of what the two processes do per tick;
+* the same with each runtime's MCAP log on (``ProcessLogger``, per-tick topics at
+  ``--log-rate``, default the CLI's 1000 Hz), each runtime's tick timed on its own: the
+  per-tick cost of each process;
 
 then the per-call cost of sealing and opening a typical DATA datagram (one COMMAND row, and
 one TELEMETRY plus one STIFFNESS row).
 
-    python benchmarks/bench_rt.py [--seconds 3] [--realtime] [--disable-gc]
+``--processes SECONDS`` instead runs ``mdteleop top``, ``mdteleop relay`` and ``mdteleop op``
+as three processes on 127.0.0.1 at ``--rate`` (default 4 kHz) with their MCAP logs, one
+trial of that length (a press held until its end), and prints each station's loop
+statistics: missed ticks, step cost, longest gap, shortest interval between ticks and the
+longest burst (consecutive ticks less than half a period apart: a catch-up burst after a
+stall would be as long as the stall in ticks).
+
+    python benchmarks/bench_rt.py [--seconds 3] [--realtime] [--disable-gc] [--log-rate 1000]
+    python benchmarks/bench_rt.py --processes 60 [--rate 4000]
 
 ``--realtime`` asks for SCHED_FIFO (needs CAP_SYS_NICE / an rtprio limit); figures from a
 shared or virtual machine include its scheduler stalls.
@@ -24,8 +35,13 @@ shared or virtual machine include its scheduler stalls.
 from __future__ import annotations
 
 import argparse
+import json
 import os
+import subprocess
+import sys
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -98,8 +114,62 @@ def _runtimes(sc):
     return tick
 
 
+class _Logged:
+    """Both runtimes over loopback, each with its MCAP log (a ``ProcessLogger``, as ``mdteleop
+    top/op --log``); each runtime's tick is timed on its own (the per-process cost)."""
+
+    log_rate_hz = 1000.0
+
+    def __init__(self, sc) -> None:
+        from mdteleop.net.mcaplog import ProcessLogger
+
+        self.dir = tempfile.TemporaryDirectory()
+        quiet = open(os.devnull, "w")  # noqa: SIM115
+        d = Path(self.dir.name)
+        self.logs = [ProcessLogger(d / "top.mcap", station="top"), ProcessLogger(d / "op.mcap", station="op")]
+        lr = min(self.log_rate_hz, sc.rate_hz)
+        self.top = TopRuntime(sc, bytes(32), "127.0.0.1:0", log=self.logs[0], log_rate_hz=lr,
+                              reporter=Reporter("top", self.logs[0], stream=quiet))
+        self.op = OpRuntime(sc, bytes(32), self.top.address, log=self.logs[1], log_rate_hz=lr,
+                            reporter=Reporter("op", self.logs[1], stream=quiet))
+        for k in range(300):  # connect and arm before timing
+            self.top.tick(k / sc.rate_hz, k)
+            self.op.tick(k / sc.rate_hz, k)
+            time.sleep(0.0002)
+        self.k0 = 300
+        self.rate_hz = sc.rate_hz
+        self.cost_ns = {"OP": [], "TOP": []}
+
+    def __call__(self, t_s: float, k: int) -> bool:
+        clock = time.perf_counter_ns
+        t = t_s + self.k0 / self.rate_hz
+        a = clock()
+        self.top.tick(t, k + self.k0)
+        b = clock()
+        keep = self.op.tick(t, k + self.k0)
+        c = clock()
+        self.cost_ns["TOP"].append(b - a)
+        self.cost_ns["OP"].append(c - b)
+        return keep
+
+    def report(self) -> None:
+        for name, c in self.cost_ns.items():
+            a = np.asarray(c[20:], dtype=np.float64) * 1e-3
+            if a.size:
+                print(f"  {name:3s} tick cost [us]  p50 {np.percentile(a, 50):8.2f}  p99 {np.percentile(a, 99):8.2f}  "
+                      f"max {a.max():9.1f}")
+        for lg in self.logs:
+            lg.close()
+        print(f"  log messages: TOP {self.logs[0].messages}, OP {self.logs[1].messages}; dropped "
+              f"TOP {self.logs[0].dropped}, OP {self.logs[1].dropped}; phase {self.op.phase_name}")
+        self.top.close()
+        self.op.close()
+        self.dir.cleanup()
+
+
 CASES = {"trivial callback": _trivial, "OP station + simulated operator": _op_side,
-         "TOP station + simulated world": _top_side, "OP + TOP runtime ticks (loopback)": _runtimes}
+         "TOP station + simulated world": _top_side, "OP + TOP runtime ticks (loopback)": _runtimes,
+         "OP + TOP runtime ticks with MCAP logs (loopback)": _Logged}
 
 
 def bench_loop(name: str, rate_hz: float, seconds: float, realtime: bool, disable_gc: bool) -> None:
@@ -120,6 +190,8 @@ def bench_loop(name: str, rate_hz: float, seconds: float, realtime: bool, disabl
     )
     print(f"  step cost     [us]  p50 {st.cost_p50_us:8.2f}  p99 {st.cost_p99_us:8.2f}  max {st.cost_max_us:9.1f}  "
           f"SCHED_FIFO {'yes' if st.realtime else 'no'}")
+    if hasattr(tick, "report"):
+        tick.report()
 
 
 def bench_seal(n: int) -> None:
@@ -148,16 +220,90 @@ def bench_seal(n: int) -> None:
               f"open+decode {t_open / 1e3:6.2f} us  per datagram")
 
 
+def bench_processes(seconds: float, rate_hz: float) -> None:
+    """``mdteleop top``, ``relay`` and ``op`` as three processes at ``rate_hz`` for one trial of
+    ``seconds``, with MCAP logs; prints each station's loop statistics."""
+    from mdteleop.net.mcaplog import read_mcap
+    from mdteleop.net.protocol import keygen
+
+    cli = [sys.executable, "-m", "mdteleop.cli.main"]
+    with tempfile.TemporaryDirectory() as tmp:
+        d = Path(tmp)
+        keygen(d / "psk.key")
+        # a press held until the end of the trial: the operator is in contact most of the run
+        (d / "long.toml").write_text(f"max_duration_s = {seconds + 5.0}\n[operator]\npress_time_s = {seconds}\n")
+        common = ["--key", str(d / "psk.key"), "--rate", f"{rate_hz:g}", "--config", str(d / "long.toml")]
+        procs = []
+
+        def start(name: str, *args: str) -> subprocess.Popen:
+            p = subprocess.Popen(cli + list(args), stdout=subprocess.DEVNULL, stderr=open(d / f"{name}.err", "wb"),  # noqa: SIM115
+                                 stdin=subprocess.DEVNULL, env=dict(os.environ, PYTHONUNBUFFERED="1"))
+            procs.append(p)
+            return p
+
+        def port(name: str, marker: str) -> int:
+            end = time.monotonic() + 120.0
+            while time.monotonic() < end:
+                for line in (d / f"{name}.err").read_text(errors="replace").splitlines():
+                    if marker in line:
+                        return int(line.split(marker, 1)[1].split()[0].rstrip(";,"))
+                time.sleep(0.05)
+            raise SystemExit(f"{name} did not start:\n{(d / f'{name}.err').read_text()}")
+
+        try:
+            start("top", "top", "--listen", "127.0.0.1:0", "--once", "--log", str(d / "top.mcap"), *common)
+            top_port = port("top", "listening on 127.0.0.1:")
+            start("relay", "relay", "--listen", "127.0.0.1:0", "--to", f"127.0.0.1:{top_port}", "--delay", "100ms")
+            relay_port = port("relay", "relay 127.0.0.1:")
+            op = start("op", "op", "--connect", f"127.0.0.1:{relay_port}", "--log", str(d / "op.mcap"),
+                       "--json", str(d / "op.json"), "--quiet", *common)
+            op.wait(seconds + 120.0)
+            procs[0].wait(30.0)
+        finally:
+            for p in reversed(procs):
+                if p.poll() is None:
+                    p.terminate()
+                    p.wait(10.0)
+        if not (d / "op.json").exists() or procs[-1].returncode not in (0, 3):
+            for name in ("top", "relay", "op"):
+                print(f"--- {name}:\n" + (d / f"{name}.err").read_text(errors="replace")[-3000:])
+        if not (d / "op.json").exists():
+            raise SystemExit("the OP wrote no result")
+        res = json.loads((d / "op.json").read_text())
+        top_stats = read_mcap(d / "top.mcap", ["/rt/stats"]).get("/rt/stats", [{}])[-1]
+        op_log = res["runtime"].get("log", {})
+        print(f"OP + TOP + relay processes at {rate_hz:g} Hz, trial {seconds:g} s (valid {res['runtime']['valid']}, "
+              f"phase {res['runtime']['phase']}; OP log dropped {op_log.get('dropped', 'n/a')})")
+        for name, st in (("OP", res["runtime"]["loop"]), ("TOP", top_stats)):
+            n = st["ticks"] + st["missed"]
+            print(f"  {name:3s} {st['ticks']} ticks, {st['missed']} missed ({100.0 * st['missed'] / max(1, n):.3f} %), "
+                  f"step cost p50 {st['cost_p50_us']:.1f} p99 {st['cost_p99_us']:.1f} us, lateness p99 "
+                  f"{st['lateness_p99_us']:.1f} us, longest gap {st.get('gap_max_ms', float('nan')):.2f} ms, "
+                  f"shortest interval {st.get('interval_min_us', float('nan')):.1f} us (period {1e6 / rate_hz:.0f} us), "
+                  f"longest burst {st.get('burst_max', 'n/a')}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=3.0, help="duration of each loop run [s]")
     ap.add_argument("--realtime", action="store_true", help="request SCHED_FIFO")
     ap.add_argument("--disable-gc", action="store_true", help="turn the garbage collector off while looping")
     ap.add_argument("--seal-iterations", type=int, default=20000)
+    ap.add_argument("--log-rate", type=float, default=1000.0, help="per-tick log topics' rate in the logged case [Hz]")
+    ap.add_argument("--processes", type=float, default=None, metavar="SECONDS",
+                    help="run top, relay and op as processes for one trial of SECONDS instead")
+    ap.add_argument("--rate", type=float, default=RATE_4KHZ, help="control rate of --processes [Hz]")
+    ap.add_argument("--only", default=None, help="run only the loop cases whose name contains this text")
     a = ap.parse_args()
+    if a.processes is not None:
+        bench_processes(a.processes, a.rate)
+        return
+    _Logged.log_rate_hz = a.log_rate
     warm_up_stations(Scenario(), op=True, top=True)
     for rate in (RATE_1KHZ, RATE_4KHZ):
         for name in CASES:
+            if a.only is not None and a.only not in name:
+                continue
             bench_loop(name, rate, a.seconds, a.realtime, a.disable_gc)
     bench_seal(a.seal_iterations)
 

@@ -66,6 +66,10 @@ def test_overrun_skips_ahead_without_burst():
     assert st.overruns >= 1
     assert st.gap_max_ms >= 20.5 and st.gap_max_ms == pytest.approx(gaps.max() * 1e-6, abs=0.5)  # the stall, in the stats
     assert "longest gap" in st.summary()
+    # the loop's own burst statistic says the same: at most one short interval in a row, and
+    # the shortest interval is the one measured from inside the callbacks (within a tick's cost)
+    assert st.burst_max <= 2 and "longest burst" in st.summary()
+    assert st.interval_min_us == pytest.approx(gaps.min() * 1e-3, abs=100.0)
     executed_after = len(idx) - 50
     assert executed_after <= 300 - after  # at most one callback per remaining deadline
 

@@ -11,7 +11,11 @@ a burst of ticks to catch up. The callback receives the nominal time of its dead
 Statistics (:class:`LoopStats`): *lateness* = start of the callback - its deadline;
 *period jitter* = |interval between consecutive callback starts - interval between
 their deadlines| (one period unless ticks were skipped); *step cost* =
-duration of the callback. Percentiles cover the last ``stats_window`` ticks; counts and
+duration of the callback; *shortest interval* between two callback starts and *longest
+burst*, the longest run of consecutive callbacks started less than half a period after the
+previous one. A catch-up burst after a stall would make it as long as the stall in ticks;
+without one it stays at most 1 (a tick preempted between its deadline check and its start
+runs late, and the next one then runs on time, closer to it). Percentiles cover the last ``stats_window`` ticks; counts and
 maxima cover the whole run.
 
 Real-time scheduling: with ``realtime=True`` the loop asks for ``SCHED_FIFO`` (priority
@@ -96,6 +100,8 @@ class LoopStats:
     cost_max_us: float
     realtime: bool  # SCHED_FIFO was granted
     gap_max_ms: float = float("nan")  # longest time between two callbacks that ran [ms]: the worst stall
+    interval_min_us: float = float("nan")  # shortest time between two callback starts [us]
+    burst_max: int = 0  # longest run of consecutive callbacks started < half a period apart: no burst after a stall
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -107,7 +113,8 @@ class LoopStats:
             f"period jitter p50 {self.jitter_p50_us:.1f} p99 {self.jitter_p99_us:.1f} p99.9 {self.jitter_p999_us:.1f} "
             f"max {self.jitter_max_us:.1f} us; lateness p99 {self.lateness_p99_us:.1f} max {self.lateness_max_us:.1f} us; "
             f"step cost p50 {self.cost_p50_us:.1f} p99 {self.cost_p99_us:.1f} us; "
-            f"longest gap {self.gap_max_ms:.1f} ms"
+            f"longest gap {self.gap_max_ms:.1f} ms, shortest interval {self.interval_min_us:.1f} us, "
+            f"longest burst {self.burst_max}"
             f"{'; SCHED_FIFO' if self.realtime else ''}"
         )
 
@@ -169,6 +176,9 @@ class RtLoop:
         self._max_jit = 0
         self._max_cost = 0
         self._max_gap = 0
+        self._min_interval = 1 << 62
+        self._burst = 0
+        self._burst_max = 0
         self._njit = 0
         self._elapsed_ns = 0
         self._rt_granted = False
@@ -200,6 +210,7 @@ class RtLoop:
         period = self.period_ns
         spin = self.spin_ns
         late = self.late_ns
+        half_period = period // 2
         n = self._n
         lat_a, jit_a, cost_a = self._lat, self._jit, self._cost
         tick = self.tick
@@ -244,8 +255,17 @@ class RtLoop:
                 if prev_start is not None:
                     # jitter compares consecutive callbacks that ran (skipped deadlines are counted as
                     # missed); the gap says how long the station did not run at all
-                    if start - prev_start > self._max_gap:
-                        self._max_gap = start - prev_start
+                    interval = start - prev_start
+                    if interval > self._max_gap:
+                        self._max_gap = interval
+                    if interval < self._min_interval:
+                        self._min_interval = interval
+                    if interval < half_period:
+                        self._burst += 1
+                        if self._burst > self._burst_max:
+                            self._burst_max = self._burst
+                    else:
+                        self._burst = 0
                     j = abs((start - prev_start) - (deadline - prev_deadline))
                     jit_a[self._njit % n] = j
                     self._njit += 1
@@ -293,6 +313,8 @@ class RtLoop:
             cost_max_us=self._max_cost * 1e-3 if m else float("nan"),
             realtime=self._rt_granted,
             gap_max_ms=self._max_gap * 1e-6 if mj else float("nan"),
+            interval_min_us=self._min_interval * 1e-3 if mj else float("nan"),
+            burst_max=self._burst_max,
         )
 
 

@@ -228,3 +228,26 @@ def test_result_has_the_keys_of_simulate(h):
     assert set(res["metrics"]["packets"]) == {"commands", "telemetry", "model", "video"}
     assert res["metrics"]["packets"]["telemetry"]["received"] > 50
     assert res["runtime"]["valid"] is False and res["runtime"]["top_safe_stops_in_trial_s"] == []  # running, not done
+
+
+def test_a_killed_log_writer_is_reported_and_the_trial_goes_on(tmp_path, dev):
+    import signal
+
+    from mdteleop.net.mcaplog import ProcessLogger
+
+    log = ProcessLogger(tmp_path / "op.mcap", station="op")
+    hh = Harness(device=dev, log=log)
+    try:
+        hh.until(lambda: hh.op.phase == OPR.PH_RUNNING)
+        hh.tick(200)
+        assert hh.op.result()["runtime"]["log"]["writer"] == "running"
+        os.kill(log._proc.pid, signal.SIGKILL)
+        log._proc.wait(10)
+        hh.tick(400)  # the state record every 0.1 s checks the log
+        assert hh.op.phase == OPR.PH_RUNNING  # the control loop goes on without its log
+        assert hh.events.count("log_writer_failed") == 1
+        st = hh.op.result()["runtime"]["log"]
+        assert "killed by signal 9" in st["writer"] and st["dropped"] > 400  # every message since, counted
+    finally:
+        hh.close()
+        log.close(timeout_s=2.0)

@@ -63,6 +63,23 @@ MAX_DELAY_BOUND_S = 10.0  # --max-delay: the scenario's delay bound; the master 
 CONNECT_TIMEOUT_BOUND_S = 3600.0
 ARM_WINDOW_BOUND_S = 10.0
 RUNTIME_RATES_HZ = (1000.0, 4000.0)  # the rates the real-time loop is built and measured for
+LOG_QUEUE_BOUND_MIB = (1, 1024)  # --log-queue: the log writer's queue [MiB] (mcaplog.LOG_QUEUE_MIN/MAX_BYTES)
+LOG_QUEUE_HELP = ("bound of the log's queue to its writer process in MiB (default 16, 1..1024); what does not fit is "
+                  "dropped and counted, the control loop never waits for the log")
+
+
+def _log_queue(value: str | None) -> int:
+    """--log-queue MiB -> bytes (default 16 MiB); one-line error naming the value outside 1..1024."""
+    if value is None:
+        return 16 << 20
+    try:
+        mib = int(value)
+    except ValueError:
+        raise _Bad(f"--log-queue: {value!r} is not a whole number of MiB") from None
+    lo, hi = LOG_QUEUE_BOUND_MIB
+    if not lo <= mib <= hi:
+        raise _Bad(f"--log-queue: {value!r} not in {lo}..{hi} MiB")
+    return mib << 20
 
 
 def _scenario(config: Path | None, flags: dict[str, Any], *, given: bool = False):
@@ -107,7 +124,7 @@ def _address(text: str | None, flag: str, *, destination: bool = False):
     return addr
 
 
-def _open_log(path: Path | None, station: str, sc, psk: bytes, extra: dict[str, str]):
+def _open_log(path: Path | None, station: str, sc, psk: bytes, extra: dict[str, str], queue_bytes: int = 16 << 20):
     from mdteleop.net.mcaplog import ProcessLogger
     from mdteleop.net.protocol import key_fingerprint
 
@@ -119,7 +136,7 @@ def _open_log(path: Path | None, station: str, sc, psk: bytes, extra: dict[str, 
         what = "is not a directory" if parent.exists() else "does not exist (create it first)"
         raise _Bad(f"--log: cannot write {str(path)!r}: directory {str(parent)!r} {what}")
     try:
-        return ProcessLogger(path, station=station, metadata=meta)
+        return ProcessLogger(path, station=station, metadata=meta, max_backlog_bytes=queue_bytes)
     except FileExistsError as e:
         raise _Bad(f"--log: {e} (a log is never overwritten: choose another name or remove it)") from None
     except OSError as e:
@@ -195,6 +212,7 @@ def top_cmd(
     arm_window: Optional[str] = typer.Option(None, help="how long an ARM request enables a re-arm (default 1 s, at most 10 s)"),
     log_rate: Optional[str] = typer.Option(None, help="rate of the per-tick log topics (default 1000 Hz, at most the "
                                            "control rate)"),
+    log_queue: Optional[str] = typer.Option(None, help=LOG_QUEUE_HELP),
     realtime: bool = typer.Option(True, "--realtime/--no-realtime", help="ask for SCHED_FIFO (warns when refused)"),
     quiet: bool = typer.Option(False, help="print only safety events, warnings and errors"),
     max_force: Optional[str] = typer.Option(None, help="limit: largest actuator force a session may use, and largest "
@@ -279,7 +297,8 @@ def top_cmd(
                 rb.open_viewer()
         except (ValueError, BackendUnavailable) as e:
             raise _Bad(str(e)) from None
-        lg = _open_log(log, "top", sc, psk, {"listen": f"{addr[0]}:{addr[1]}", "robot": robot, "camera": camera})
+        lg = _open_log(log, "top", sc, psk, {"listen": f"{addr[0]}:{addr[1]}", "robot": robot, "camera": camera},
+                       _log_queue(log_queue))
         try:
             from mdteleop.cli.ros2_cmds import open_view
 
@@ -322,6 +341,8 @@ def top_cmd(
             "rt_holds", "rt_safe_stops", "rt_stalls", "rt_arms",
             "rt_arm_flags_ignored", "endpoint_received", "endpoint_rejected_bad_tag", "endpoint_rejected_replay",
             "endpoint_rejected_malformed", "link_unknown_session", "link_off_path", "link_path_migrations")))
+        if "log_dropped" in snap:
+            reporter.line(f"log: {snap['log_messages']} messages, {snap['log_dropped']} dropped, writer {snap['log_writer']}")
         if video is not None:
             cam = {**video.counters(), **{f"camera_{k}": v for k, v in video.camera.stats().items()}}
             reporter.line("camera: " + ", ".join(f"{k}={v}" for k, v in cam.items()))
@@ -350,6 +371,7 @@ def op_cmd(
     max_delay: Optional[str] = typer.Option(None, help="largest round trip MDT can compensate (default 4 s, at most 10 s)"),
     log_rate: Optional[str] = typer.Option(None, help="rate of the per-tick log topics (default 1000 Hz, at most the "
                                            "control rate)"),
+    log_queue: Optional[str] = typer.Option(None, help=LOG_QUEUE_HELP),
     realtime: bool = typer.Option(True, "--realtime/--no-realtime", help="ask for SCHED_FIFO (warns when refused)"),
     quiet: bool = typer.Option(False, help="no metrics on stdout; only safety events, warnings and errors on stderr"),
     method: Optional[str] = typer.Option(None, help=SCENARIO_HELP + " mmt, mdt (the paper's) or mdt-dt; OP and TOP "
@@ -399,7 +421,7 @@ def op_cmd(
             dev = make_device(device, sc)
         except (ValueError, BackendUnavailable) as e:
             raise _Bad(str(e)) from None
-        lg = _open_log(log, "op", sc, psk, {"connect": f"{addr[0]}:{addr[1]}", "device": device})
+        lg = _open_log(log, "op", sc, psk, {"connect": f"{addr[0]}:{addr[1]}", "device": device}, _log_queue(log_queue))
         try:
             from mdteleop.cli.ros2_cmds import open_view
 

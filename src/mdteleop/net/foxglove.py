@@ -84,6 +84,17 @@ class FoxgloveView:
     def register_topic(self, topic: str, schema: dict, schema_name: str | None = None) -> None:
         self._schemas.setdefault(topic, schema)
 
+    def register_record(self, topic: str, schema: dict, fields, fmt: str) -> int:
+        self.register_topic(topic, schema)
+        return 0
+
+    def write_record(self, channel, values, log_time_ns: int | None = None) -> None:
+        """A record of a :class:`~mdteleop.net.mcaplog.RecordChannel`, encoded only when not thinned out."""
+        if time.time_ns() - self._last_ns.get(channel.topic, 0) < self.min_gap_ns:
+            self.thinned += 1
+            return
+        self.push(channel.topic, channel.encode(values), log_time_ns)
+
     def push(self, topic: str, data: bytes, t_ns: int | None = None, *, thin: bool = True) -> None:
         t = time.time_ns() if t_ns is None else int(t_ns)
         if thin:
@@ -217,6 +228,15 @@ class TeeLog:
         if self.log is not None:
             self.log.write_row(row, log_time_ns, topic)
         self.view.write_row(row, log_time_ns, topic)
+
+    def register_record(self, topic: str, schema: dict, fields, fmt: str) -> int:
+        self.view.register_record(topic, schema, fields, fmt)
+        return self.log.register_record(topic, schema, fields, fmt) if self.log is not None else 0
+
+    def write_record(self, channel, values, log_time_ns=None) -> None:
+        if self.log is not None:
+            self.log.write_record(channel, values, log_time_ns)
+        self.view.write_record(channel, values, log_time_ns)
 
     def write_encoded(self, topic, data, log_time_ns=None, publish_time_ns=None) -> None:
         if self.log is not None:

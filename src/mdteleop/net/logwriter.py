@@ -1,11 +1,13 @@
-"""Child process of :class:`mdteleop.net.mcaplog.ProcessLogger`: writes the MCAP file.
+"""Child process of :class:`mdteleop.net.mcaplog.ProcessLogger`: encodes and writes the MCAP file.
 
-``python -m mdteleop.net.logwriter FD`` reads length-prefixed pickled frames from stdin
-(``open``, ``schema``, ``msg``), writes them with :class:`~mdteleop.net.mcaplog.McapLogger`
-to the already open file descriptor ``FD``, and finishes the file at end-of-file of its
-stdin, which is also what happens when the parent is killed. Termination signals are
-ignored: only the parent's end decides when the file is finished. The frames come from
-the parent process only (a pipe it created), never from the network.
+``python -m mdteleop.net.logwriter FD`` reads length-prefixed frames from stdin (see
+``mcaplog.FRAME``: message rows and records as raw float64 values, everything else
+pickled), encodes them as JSON with the encoders of :mod:`mdteleop.net.mcaplog`, writes
+them with :class:`~mdteleop.net.mcaplog.McapLogger` to the already open file descriptor
+``FD``, and finishes the file at end-of-file of its stdin, which is also what happens when
+the parent is killed. Termination signals are ignored: only the parent's end decides when
+the file is finished. The frames come from the parent process only (a pipe it created),
+never from the network.
 """
 
 from __future__ import annotations
@@ -15,8 +17,6 @@ import pickle
 import signal
 import struct
 import sys
-
-FRAME = struct.Struct("<I")
 
 
 def _read_exact(f, n: int) -> bytes | None:
@@ -38,32 +38,59 @@ def main(argv: list[str] | None = None) -> int:
         os.nice(5)
     except OSError:
         pass
-    from mdteleop.net.mcaplog import McapLogger
+    from mdteleop.net import mcaplog as L
 
     fd = int(args[0])
     f_in = sys.stdin.buffer
     logger = None
+    topics: dict[int, str] = {}  # channel id of the parent -> topic
+    records: dict[int, tuple] = {}  # channel id -> (encoder, values struct)
+    row_values = struct.Struct(f"<{L.MSG_LEN}d")
+    row_head = struct.Struct("<Hq")
     try:
         while True:
-            head = _read_exact(f_in, FRAME.size)
+            head = _read_exact(f_in, L.FRAME.size)
             if head is None:
                 break
-            body = _read_exact(f_in, FRAME.unpack(head)[0])
+            body = _read_exact(f_in, L.FRAME.unpack(head)[0])
             if body is None:
                 break
-            msg = pickle.loads(body)
-            op = msg[0]
-            if op == "open":
+            op = body[0]
+            if op == L.OP_ROW and logger is not None:
+                ch, t = row_head.unpack_from(body, 1)
+                vals = row_values.unpack_from(body, 1 + row_head.size)
+                enc = L._ROW_ENCODERS.get(int(vals[L.F_TYPE]))
+                if enc is not None:
+                    data, pub = enc(vals)
+                    logger.write_encoded(topics[ch], data, t, pub if pub is not None else t)
+                continue
+            if op == L.OP_RECORD and logger is not None:
+                ch, t = row_head.unpack_from(body, 1)
+                enc, values = records[ch]
+                logger.write_encoded(topics[ch], enc(values.unpack_from(body, 1 + row_head.size)), t)
+                continue
+            if op != L.OP_PICKLE:
+                continue
+            msg = pickle.loads(body[1:])
+            kind = msg[0]
+            if kind == "open":
                 _, name, meta, chunk_size, flush_s = msg
                 station = meta.pop("station", "")
-                logger = McapLogger(name, station=station, metadata=meta, chunk_size=chunk_size,
-                                    flush_interval_s=flush_s, fileobj=os.fdopen(fd, "wb"))
+                logger = L.McapLogger(name, station=station, metadata=meta, chunk_size=chunk_size,
+                                      flush_interval_s=flush_s, fileobj=os.fdopen(fd, "wb"))
             elif logger is None:
                 continue
-            elif op == "schema":
-                _, topic, schema, schema_name = msg
+            elif kind == "schema":
+                _, ch, topic, schema, schema_name = msg
+                topics[ch] = topic
                 logger.register_topic(topic, schema, schema_name)
-            elif op == "msg":
+            elif kind == "record":
+                _, ch, fields, fmt = msg
+                records[ch] = (L.record_encoder(fields, fmt), struct.Struct(f"<{len(fields)}d"))
+            elif kind == "json":
+                _, topic, obj, t, pub = msg
+                logger.write_json(topic, obj, t, pub)
+            elif kind == "msg":
                 _, topic, data, t, pub = msg
                 logger.write_encoded(topic, data, t, pub)
     finally:

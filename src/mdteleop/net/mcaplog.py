@@ -244,7 +244,15 @@ class McapLogger:
         self._seq[topic] = 0
         return ch
 
+    def register_record(self, topic: str, schema: dict, fields: tuple[str, ...], fmt: str) -> int:
+        """Register a :class:`RecordChannel`'s topic (numeric records of ``fields``); its channel id."""
+        return self.register_topic(topic, schema)
+
     # ---- writing
+
+    def write_record(self, channel: RecordChannel, values: tuple, log_time_ns: int | None = None) -> None:
+        """Write one record of a :class:`RecordChannel` (encoded here, in the caller's thread)."""
+        self.write_encoded(channel.topic, channel.encode(values), log_time_ns)
 
     def write_json(self, topic: str, obj: dict, log_time_ns: int | None = None, publish_time_ns: int | None = None) -> None:
         """Write one JSON object on ``topic`` (registered on first use with its default schema,
@@ -362,7 +370,8 @@ def _num(v: float) -> str:
 
 
 def _make_row_encoder(cls: type):
-    """Encoder of one message type: row -> (JSON bytes, publish time [ns] or None).
+    """Encoder of one message type: row (array or sequence of MSG_LEN floats) -> (JSON bytes,
+    publish time [ns] or None).
 
     Same output as ``json.dumps(row_to_dict(row), separators=(",", ":"))``.
     """
@@ -379,8 +388,8 @@ def _make_row_encoder(cls: type):
     # the dataclass lists seq, t_send_s first: row fields 1 and 2
     keys = [f'"{name}":' for name, _, _ in parts]
 
-    def encode(r: np.ndarray) -> tuple[bytes, int | None]:
-        vals = r.tolist()
+    def encode(r) -> tuple[bytes, int | None]:
+        vals = r.tolist() if hasattr(r, "tolist") else r
         out = []
         for key, (_, kind, j) in zip(keys, parts):
             if kind == "float":
@@ -402,12 +411,32 @@ def _make_row_encoder(cls: type):
 _ROW_ENCODERS = {t: _make_row_encoder(c) for t, c in MESSAGE_CLASSES.items()}
 
 
+def record_encoder(fields: tuple[str, ...], fmt: str = "%.10g"):
+    """Encoder of flat numeric records: values in ``fields`` order -> JSON bytes (``fmt`` per
+    number, non-finite values ``null``); ``ValueError`` when the number of values is wrong.
+    Used by :class:`RecordChannel` in-process and by the writer process of :class:`ProcessLogger`."""
+    template = "{" + ",".join(f'"{n}":{fmt}' for n in fields) + "}"
+    keys = [f'"{n}":' for n in fields]
+    n_fields = len(fields)
+
+    def encode(values: Iterable[float], topic: str = "") -> bytes:
+        vals = [float(v) for v in values]
+        if len(vals) != n_fields:
+            raise ValueError(f"{topic}: {len(vals)} values for {n_fields} fields")
+        if all(map(math.isfinite, vals)):
+            return (template % tuple(vals)).encode()
+        return ("{" + ",".join(k + (fmt % v if math.isfinite(v) else "null") for k, v in zip(keys, vals)) + "}").encode()
+
+    return encode
+
+
 class RecordChannel:
     """Fast writer of flat numeric records (one JSON object per message) on one topic.
 
     For per-tick traces inside a real-time loop: the JSON text is produced by one
     ``%``-format with ``fmt`` (default ``%.10g``: 10 significant digits, i.e. 0.1 µs at
     1000 s, 1 nm at 10 m) instead of ``json.dumps``; non-finite values become ``null``.
+    With a :class:`ProcessLogger` the values go raw to its writer process, which encodes them.
     ``fields`` are the key names (with their unit in the name); the schema marks each as
     a number. ``description`` goes into the JSON schema.
     """
@@ -430,25 +459,17 @@ class RecordChannel:
             "required": list(self.fields),
             "additionalProperties": False,
         }
-        logger.register_topic(topic, schema)
-        self._template = "{" + ",".join(f'"{n}":{fmt}' for n in self.fields) + "}"
-        self._keys = [f'"{n}":' for n in self.fields]
-        self._fmt = fmt
-        self._n = len(self.fields)
+        self.fmt = fmt
+        self._encode = record_encoder(self.fields, fmt)
+        self._id = logger.register_record(topic, schema, self.fields, fmt)
 
     def encode(self, values: Iterable[float]) -> bytes:
         """The JSON bytes of one record (``values`` in field order)."""
-        vals = [float(v) for v in values]
-        if len(vals) != self._n:
-            raise ValueError(f"{self.topic}: {len(vals)} values for {self._n} fields")
-        if all(map(math.isfinite, vals)):
-            return (self._template % tuple(vals)).encode()
-        fmt = self._fmt
-        return ("{" + ",".join(k + (fmt % v if math.isfinite(v) else "null") for k, v in zip(self._keys, vals)) + "}").encode()
+        return self._encode(values, self.topic)
 
-    def write(self, values: Iterable[float], log_time_ns: int | None = None) -> None:
-        """Write one record."""
-        self.logger.write_encoded(self.topic, self.encode(values), log_time_ns)
+    def write(self, values: tuple, log_time_ns: int | None = None) -> None:
+        """Write one record (a tuple of numbers in field order)."""
+        self.logger.write_record(self, values, log_time_ns)
 
 
 def _register_close(logger: McapLogger):
@@ -566,27 +587,53 @@ def is_complete(path: str | os.PathLike[str]) -> bool:
     return _complete(Path(path))
 
 
+# frames from a ProcessLogger to its writer process (``mdteleop.net.logwriter``): a u32 length,
+# then the body; the body's first byte says what it is
+FRAME = struct.Struct("<I")
+OP_PICKLE = 0  # a pickled tuple: ("open", ...), ("schema", ...), ("record", ...), ("json", ...), ("msg", ...)
+OP_ROW = 1  # a message row: channel id (u16), topic-or-default flag, log time [ns] (i64), MSG_LEN float64
+OP_RECORD = 2  # a record of a RecordChannel: channel id (u16), log time [ns] (i64), its values as float64
+ROW_FRAME = struct.Struct(f"<IBHq{MSG_LEN}d")
+RECORD_HEAD = struct.Struct("<IBHq")
+
+LOG_QUEUE_DEFAULT_BYTES = 16 << 20  # the default bound of a ProcessLogger's queue [bytes]
+LOG_QUEUE_MIN_BYTES = 1 << 20  # [bytes]
+LOG_QUEUE_MAX_BYTES = 1 << 30  # the largest queue a ProcessLogger accepts [bytes]
+
+
 class ProcessLogger(McapLogger):
-    """:class:`McapLogger` whose file is written by a child process, for real-time loops.
+    """:class:`McapLogger` whose messages are encoded and written by a child process, for real-time loops.
 
-    Compressing and writing a 256 KiB chunk takes milliseconds, and on a loaded machine
-    a file write can stall for tens of milliseconds: in a 1 kHz control loop that is a
-    watchdog trip. Here the loop only encodes each message (microseconds) and appends
-    it to a buffer that goes, every ``pipe_flush_s`` or 16 KiB, into a non-blocking pipe
-    to a child process (``python -m mdteleop.net.logwriter``) that owns the MCAP writer.
-    The file is opened (exclusively unless ``overwrite``) by this process and handed to
-    the child, so "file exists" is reported here, synchronously.
+    Encoding a message as JSON costs 5-30 µs of Python, compressing and writing a 256 KiB
+    chunk milliseconds, and on a loaded machine a file write can stall for tens of
+    milliseconds: inside a 4 kHz control loop (250 µs per tick) each of these is a missed
+    tick or a watchdog trip. Here the loop only packs each message's raw numbers
+    (:meth:`write_row`: the row's float64 values; :class:`RecordChannel` records: their
+    values) with one ``struct`` call into a queue; every ``pipe_flush_s`` or 16 KiB the
+    queue goes into a non-blocking pipe to a child process (``python -m
+    mdteleop.net.logwriter``), which encodes the JSON with the same encoders as
+    :class:`McapLogger` and owns the MCAP writer. Rare records (events, state snapshots,
+    metrics) travel pickled and are JSON-encoded there too. A process, not a thread: a
+    writer thread would take the interpreter lock from the loop for as long as it encodes.
+    The file is opened (exclusively unless ``overwrite``) by this process and handed to the
+    child, so "file exists" is reported here, synchronously.
 
-    Side effect worth having: when this process dies, even by SIGKILL, the child reads
-    end-of-file and finishes the MCAP file (summary and footer), so a killed station
-    still leaves a complete log (all but the last ``pipe_flush_s`` of messages). The
-    child ignores SIGINT/SIGTERM/SIGHUP (a Ctrl-C in the terminal reaches the whole
-    process group) and ends only at end-of-file. When the pipe is full the messages wait
-    in memory up to ``max_backlog_bytes``; beyond that they are dropped and counted in
-    :attr:`dropped`.
+    Bounded, never blocking: the queue holds at most ``max_backlog_bytes`` (default 16
+    MiB, :data:`LOG_QUEUE_MIN_BYTES` .. :data:`LOG_QUEUE_MAX_BYTES`) that the pipe has not
+    taken yet; a message that does not fit is dropped and counted in :attr:`dropped`
+    (messages are written in order; a dropped one leaves a gap in its topic's sequence
+    numbers). When the writer process ends (killed, crashed, disk error) the logger goes to
+    a defined state: :attr:`pipe_error` says why, every later message is dropped and
+    counted (what the pipe and the queue held at that moment is lost with it), the loop goes
+    on. :meth:`status` reports all of it for the run's result.
+
+    When this process dies, even by SIGKILL, the child reads end-of-file and finishes the
+    MCAP file (summary and footer), so a killed station still leaves a complete log (all
+    but the last ``pipe_flush_s`` of messages). The child ignores SIGINT/SIGTERM/SIGHUP (a
+    Ctrl-C in the terminal reaches the whole process group) and ends only at end-of-file.
     """
 
-    FRAME = struct.Struct("<I")
+    FRAME = FRAME
 
     def __init__(
         self,
@@ -598,7 +645,7 @@ class ProcessLogger(McapLogger):
         flush_interval_s: float = 1.0,
         metadata: dict[str, str] | None = None,
         pipe_flush_s: float = 0.01,
-        max_backlog_bytes: int = 64 << 20,
+        max_backlog_bytes: int = LOG_QUEUE_DEFAULT_BYTES,
     ) -> None:
         import pickle
         import subprocess
@@ -607,6 +654,10 @@ class ProcessLogger(McapLogger):
         self.path = Path(path)
         if chunk_size < 1024:
             raise ValueError(f"chunk_size={chunk_size} below 1024 bytes")
+        if not LOG_QUEUE_MIN_BYTES <= max_backlog_bytes <= LOG_QUEUE_MAX_BYTES:
+            raise ValueError(f"log queue of {max_backlog_bytes} bytes not in {LOG_QUEUE_MIN_BYTES}..{LOG_QUEUE_MAX_BYTES}")
+        if not (math.isfinite(pipe_flush_s) and 0.0 <= pipe_flush_s <= 1.0):
+            raise ValueError(f"pipe_flush_s={pipe_flush_s} not in 0..1 s")
         flags = os.O_WRONLY | os.O_CREAT | (os.O_TRUNC if overwrite else os.O_EXCL)
         try:
             fd = os.open(self.path, flags, 0o644)
@@ -629,11 +680,15 @@ class ProcessLogger(McapLogger):
             pass
         os.set_blocking(self._pipe, False)
         self._buf = bytearray()
+        self._pipe_full = False  # the last write left data behind: wait pipe_flush_s before the next
         self._pipe_flush_ns = int(pipe_flush_s * 1e9)
         self._last_pipe_ns = time.monotonic_ns()
         self._max_backlog = int(max_backlog_bytes)
         self._next_id = 1
+        self._row_channels: dict[tuple[int, str | None], int] = {}
+        self._record_frames: dict[int, struct.Struct] = {}
         self.dropped = 0
+        self.queue_max_bytes = 0  # the largest queue seen [bytes]
         self.pipe_error: str | None = None
         self._init_common(station, flush_interval_s)
         meta = {"station": station, "software": f"mdteleop {__version__}"}
@@ -641,32 +696,50 @@ class ProcessLogger(McapLogger):
         self._send(("open", self.path.name, {str(k): str(v) for k, v in meta.items()}, chunk_size, flush_interval_s))
         self._push(force=True)
 
-    def _send(self, obj: tuple) -> None:
-        data = self._pickle.dumps(obj, protocol=5)
-        if len(self._buf) + len(data) > self._max_backlog:
+    # ---- the queue (caller holds the lock)
+
+    def _enqueue(self, frame: bytes) -> bool:
+        """Append one frame (its length prefix included); False (counted) when it does not fit or the writer ended."""
+        if self.pipe_error is not None or len(self._buf) + len(frame) > self._max_backlog:
             self.dropped += 1
-            return
-        self._buf += self.FRAME.pack(len(data))
-        self._buf += data
+            return False
+        self._buf += frame
+        if len(self._buf) > self.queue_max_bytes:
+            self.queue_max_bytes = len(self._buf)
+        return True
+
+    def _send(self, obj: tuple) -> bool:
+        data = self._pickle.dumps(obj, protocol=5)
+        return self._enqueue(FRAME.pack(len(data) + 1) + bytes((OP_PICKLE,)) + data)
 
     def _push(self, force: bool = False) -> None:
+        if not self._buf:
+            return
         now = time.monotonic_ns()
-        if not self._buf or (not force and len(self._buf) < 16384 and now - self._last_pipe_ns < self._pipe_flush_ns):
-            return
+        if not force and now - self._last_pipe_ns < self._pipe_flush_ns and (self._pipe_full or len(self._buf) < 16384):
+            return  # a full pipe is tried again after pipe_flush_s, not at every message
         self._last_pipe_ns = now
-        if self.pipe_error is not None:
-            self.dropped += 1
-            self._buf.clear()
-            return
         try:
             n = os.write(self._pipe, self._buf)
         except BlockingIOError:
+            self._pipe_full = True
             return
-        except (BrokenPipeError, OSError) as e:
-            self.pipe_error = f"log writer process ended ({e})"
-            self._buf.clear()
+        except OSError as e:  # BrokenPipeError: the writer process ended
+            self._writer_ended(e)
             return
+        self._pipe_full = n < len(self._buf)
         del self._buf[:n]
+
+    def _writer_ended(self, e: BaseException | None) -> None:
+        code = self._proc.poll()
+        how = f"exit status {code}" if code is not None and code >= 0 else (
+            f"killed by signal {-code}" if code is not None else f"{type(e).__name__}: {e}")
+        # what the pipe and the queue held then is lost with the writer (the file ends at the
+        # writer's last complete chunk); every message from now on is dropped and counted
+        self.pipe_error = f"log writer process ended ({how}); later messages dropped"
+        self._buf.clear()
+
+    # ---- channels
 
     def _register(self, topic: str, schema: dict, schema_name: str | None = None) -> int:
         ch = self._channels.get(topic)
@@ -676,43 +749,117 @@ class ProcessLogger(McapLogger):
         self._next_id += 1
         self._channels[topic] = ch
         self._seq[topic] = 0
-        self._send(("schema", topic, schema, schema_name))
+        self._send(("schema", ch, topic, schema, schema_name))
         return ch
 
+    def register_record(self, topic: str, schema: dict, fields: tuple[str, ...], fmt: str) -> int:
+        with self._lock:
+            ch = self._register(topic, schema)
+            if ch not in self._record_frames:
+                self._record_frames[ch] = struct.Struct(f"<IBHq{len(fields)}d")
+                self._send(("record", ch, tuple(fields), fmt))
+            return ch
+
+    # ---- writing (raw numbers; the writer process encodes)
+
+    def write_row(self, row: np.ndarray, log_time_ns: int | None = None, topic: str | None = None) -> None:
+        """Queue a message row (its MSG_LEN float64 values) for its default topic or ``topic``; see
+        :meth:`McapLogger.write_row` for what the writer process makes of it."""
+        vals = row.tolist() if hasattr(row, "tolist") else list(row)
+        t_type = vals[F_TYPE]
+        key = (int(t_type) if t_type == t_type else -1, topic)
+        t = time.time_ns() if log_time_ns is None else int(log_time_ns)
+        with self._lock:
+            if self._closed:
+                raise ValueError(f"log file {self.path} is closed")
+            ch = self._row_channels.get(key)
+            if ch is None:
+                cls = MESSAGE_CLASSES.get(key[0])
+                if cls is None or len(vals) != MSG_LEN:
+                    raise ValueError(f"row has unknown message type {t_type} or not {MSG_LEN} values")
+                ch = self._row_channels[key] = self._register(topic or TOPIC_OF_TYPE[key[0]], message_schema(cls))
+            if self._enqueue(ROW_FRAME.pack(ROW_FRAME.size - 4, OP_ROW, ch, t, *vals)):
+                self.messages += 1
+            self._push()
+
+    def write_record(self, channel: RecordChannel, values: tuple, log_time_ns: int | None = None) -> None:
+        """Queue one record of ``channel`` (its values as float64)."""
+        t = time.time_ns() if log_time_ns is None else int(log_time_ns)
+        with self._lock:
+            if self._closed:
+                raise ValueError(f"log file {self.path} is closed")
+            ch = self._channels.get(channel.topic)
+            fr = self._record_frames.get(ch)
+            if fr is None:
+                raise KeyError(f"record topic {channel.topic!r} is not registered with this logger")
+            try:
+                frame = fr.pack(fr.size - 4, OP_RECORD, ch, t, *values)
+            except struct.error:
+                raise ValueError(f"{channel.topic}: {len(values)} values for {len(channel.fields)} fields") from None
+            if self._enqueue(frame):
+                self.messages += 1
+            self._push()
+
+    def write_json(self, topic: str, obj: dict, log_time_ns: int | None = None, publish_time_ns: int | None = None) -> None:
+        """Queue a JSON record (pickled; the writer process encodes it)."""
+        if not isinstance(obj, dict):
+            raise TypeError(f"MCAP JSON record must be a dict, got {type(obj).__name__}")
+        t = time.time_ns() if log_time_ns is None else int(log_time_ns)
+        with self._lock:
+            if self._closed:
+                raise ValueError(f"log file {self.path} is closed")
+            self._register(topic, DEFAULT_SCHEMAS.get(topic, GENERIC_SCHEMA))
+            if self._send(("json", topic, obj, t, t if publish_time_ns is None else int(publish_time_ns))):
+                self.messages += 1
+            self._push()
+
     def _add(self, topic: str, ch: int, data: bytes, t: int, pub: int) -> None:
-        self._send(("msg", topic, data, t, pub))
-        self.messages += 1
+        if self._send(("msg", topic, data, t, pub)):
+            self.messages += 1
         self._push()
 
+    def status(self) -> dict:
+        """What happened to the messages: queued, dropped (queue full or writer ended), the
+        largest queue [bytes] and its bound, and the writer's state (``running``, ``closed`` or
+        why it ended)."""
+        return {"messages": self.messages, "dropped": self.dropped, "queue_max_bytes": self.queue_max_bytes,
+                "queue_bound_bytes": self._max_backlog,
+                "writer": self.pipe_error or ("closed" if self._closed else "running")}
+
     def flush(self) -> None:
-        """Hand everything buffered to the writer process (never blocks)."""
+        """Hand everything queued to the writer process (never blocks)."""
         with self._lock:
             if not self._closed:
                 self._push(force=True)
 
     def close(self, timeout_s: float = 30.0) -> None:
-        """Send the rest, let the writer finish the file and wait for it (at most ``timeout_s``)."""
+        """Send the rest, let the writer finish the file and wait for it (at most ``timeout_s``
+        in all; a writer that takes no data for that long is killed, its file left unfinished)."""
+        import select
+
         with self._lock:
             if self._closed:
                 return
             self._closed = True
             atexit.unregister(self._atexit)
-            os.set_blocking(self._pipe, True)
-            try:
-                if self.pipe_error is None and self._buf:
-                    os.write(self._pipe, self._buf)
-            except OSError as e:
-                self.pipe_error = f"log writer process ended ({e})"
+            end = time.monotonic() + timeout_s
+            while self._buf and self.pipe_error is None:
+                left = end - time.monotonic()
+                if left <= 0 or not select.select([], [self._pipe], [], left)[1]:
+                    self.pipe_error = f"log writer process took no data for {timeout_s:g} s"
+                    break
+                self._push(force=True)
             self._buf.clear()
             try:
                 self._proc.stdin.close()
             except OSError:
                 pass
             try:
-                self._proc.wait(timeout_s)
+                self._proc.wait(max(0.1, end - time.monotonic()))
             except Exception:
                 self._proc.kill()
                 self._proc.wait()
+                self.pipe_error = self.pipe_error or f"log writer process did not finish within {timeout_s:g} s (killed)"
 
 
 def open_logger(path: str | os.PathLike[str], *, in_process: bool = False, **kwargs: Any) -> McapLogger:

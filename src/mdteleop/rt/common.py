@@ -81,7 +81,7 @@ class Reporter:
     """
 
     always = frozenset({"warning", "hold", "safe_stop", "link_stale", "rejected", "refused", "error", "top_stopped",
-                        "sensor_fault", "device_fault"})
+                        "sensor_fault", "device_fault", "log_overflow", "log_writer_failed"})
 
     def __init__(self, station: str, log: McapLogger | None = None, stream: TextIO | None = None, quiet: bool = False) -> None:
         self.station = station
@@ -101,6 +101,47 @@ class Reporter:
             self.line(text)
         if self.log is not None and not self.log.closed:
             self.log.write_event(kind, text, **extra)
+
+
+def log_status(log) -> dict | None:
+    """The log's account of its messages (:meth:`~mdteleop.net.mcaplog.ProcessLogger.status`:
+    queued, dropped, writer state), for a run's result; None without a log."""
+    if log is None:
+        return None
+    status = getattr(log, "status", None)
+    if status is not None:
+        return status()
+    return {"messages": getattr(log, "messages", 0), "dropped": 0, "writer": "closed" if log.closed else "in-process"}
+
+
+class LogWatch:
+    """Tells the operator when the log loses messages: a ``log_overflow`` event when its queue
+    overflowed (the writer cannot keep up; at most every ``every_s``), a ``log_writer_failed``
+    event once when its writer process ended. The control loop is never held for the log:
+    what does not fit is dropped and counted (:func:`log_status`)."""
+
+    def __init__(self, reporter: Reporter, log, every_s: float = 5.0) -> None:
+        self.reporter = reporter
+        self.log = log
+        self.every_s = every_s
+        self._dropped = 0
+        self._next_s = -math.inf
+        self._failed = False
+
+    def check(self, t_s: float) -> None:
+        """Call now and then (the runtimes do at their 10 Hz state record); cheap."""
+        log = self.log
+        err = getattr(log, "pipe_error", None)
+        if err is not None and not self._failed:
+            self._failed = True
+            self.reporter.event("log_writer_failed", f"LOG WRITER FAILED: {err}; the control loop goes on without a log",
+                                t_s=t_s)
+        dropped = getattr(log, "dropped", 0)
+        if dropped > self._dropped and t_s >= self._next_s and not self._failed:
+            self.reporter.event("log_overflow", f"log queue full: {dropped - self._dropped} message(s) dropped "
+                                f"({dropped} in all); the writer does not keep up", t_s=t_s, dropped=dropped)
+            self._dropped = dropped
+            self._next_s = t_s + self.every_s
 
 
 class StopSignals:

@@ -50,6 +50,7 @@ from mdteleop.net.udp import UdpEndpoint, parse_hostport
 from mdteleop.rt.common import (
     TOPIC_TRIAL,
     TRIAL_SCHEMA,
+    LogWatch,
     LoopDriver,
     Reporter,
     StopSignals,
@@ -57,6 +58,7 @@ from mdteleop.rt.common import (
     finite_limited,
     finite_rows,
     finite_vec,
+    log_status,
     warm_up_stations,
 )
 from mdteleop.rt.devices import Display, HapticDevice, SimulatedDevice
@@ -183,6 +185,7 @@ class OpRuntime:
         self.rows_non_finite = 0  # outgoing rows dropped for NaN/Inf
         self._stats: LoopStats | None = None
         self._trace: RecordChannel | None = None
+        self._log_watch = LogWatch(self.reporter, log)
         if log is not None:
             self._trace = RecordChannel(log, TOPIC_OP_TRACE, OP_TRACE_FIELDS, title="mdteleop.OpTrace",
                                         description="OP per tick: t_s trial time (NaN before the trial), master position "
@@ -490,6 +493,7 @@ class OpRuntime:
         if t_s >= self._next_state_s:
             self._next_state_s = t_s + 0.1
             self.log.write_json(TOPIC_OP_STATE, self.snapshot())
+            self._log_watch.check(t_s)
 
     # ---- whole run
 
@@ -566,6 +570,7 @@ class OpRuntime:
             "link_state": self.link.state.value,
             "station_counters": {k: int(st[k]) for k in ("rx_telemetry", "rx_model", "rx_video", "rx_stale", "n_updates")},
             "loop": stats.as_dict() if stats is not None else None,
+            "log": log_status(self.log),
             "scenario_network": scenario_network,
             "note": "config.network.delay_s is the round trip the OP measured (its delay estimate at the end); "
                     "the scenario's own network section is runtime.scenario_network (not used: the real network "

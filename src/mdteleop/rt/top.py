@@ -60,7 +60,17 @@ from mdteleop.net.mcaplog import McapLogger, RecordChannel
 from mdteleop.net.protocol import key_fingerprint
 from mdteleop.net.udp import UdpEndpoint
 from mdteleop.rt.clock import ClockOffsetEstimator
-from mdteleop.rt.common import LoopDriver, Reporter, StopSignals, finite_limited, finite_rows, finite_vec, warm_up_stations
+from mdteleop.rt.common import (
+    LogWatch,
+    LoopDriver,
+    Reporter,
+    StopSignals,
+    finite_limited,
+    finite_rows,
+    finite_vec,
+    log_status,
+    warm_up_stations,
+)
 from mdteleop.rt.loop import LoopStats
 from mdteleop.rt.robots import RobotBackend, SimulatedRobot
 from mdteleop.rt.session import SessionPolicy, TopLimits, session_config
@@ -192,6 +202,7 @@ class TopRuntime:
         self._robot_note_s = -math.inf
         self._trace: RecordChannel | None = None
         self._ranges: RecordChannel | None = None
+        self._log_watch = LogWatch(self.reporter, log)
         if log is not None:
             self._trace = RecordChannel(log, TOPIC_TOP_TRACE, TOP_TRACE_FIELDS, title="mdteleop.TopTrace",
                                         description="TOP station per tick: status (0 running, 1 hold, 2 safe stop), "
@@ -253,6 +264,9 @@ class TopRuntime:
         d.update({f"rt_{k}": v for k, v in self.counters.__dict__.items()})
         if self.video is not None:
             d.update(self.video.counters())
+        lg = log_status(self.log)
+        if lg is not None:
+            d.update({f"log_{k}": v for k, v in lg.items()})
         d.update({f"endpoint_{k}": v for k, v in self.endpoint.counters.as_dict().items()})
         d.update({f"link_{k}": v for k, v in self.link.counters.as_dict().items()})
         return d
@@ -595,6 +609,7 @@ class TopRuntime:
         if t_s >= self._next_state_s:
             self._next_state_s = t_s + 0.1
             log.write_json(TOPIC_TOP_STATE, self.snapshot())
+            self._log_watch.check(t_s)
 
     # ---- whole run
 

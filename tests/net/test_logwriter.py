@@ -1,0 +1,96 @@
+"""The log writer of the real-time processes (``ProcessLogger`` + ``mdteleop.net.logwriter``):
+raw rows and records leave the loop, all arrive in order; a full queue drops and counts; a
+stopped or killed writer leaves the logger in a defined state that the run's result reports."""
+
+from __future__ import annotations
+
+import math
+import os
+import signal
+import time
+
+import numpy as np
+import pytest
+
+from mdteleop.core.messages import MSG_LEN, Command, Telemetry
+from mdteleop.net import mcaplog as M
+
+
+def _rows(n: int) -> list[np.ndarray]:
+    return [Command(i, i * 1e-3, (0.0, 0.01 * math.sin(i), 0.1 - i * 1e-6), (0.0, 0.0, -0.01), (0.0, 0.0, 0.5)).to_row()
+            for i in range(1, n + 1)]
+
+
+def test_rows_and_records_all_arrive_in_order_and_equal_to_the_in_process_encoding(tmp_path):
+    rows = _rows(20000)
+    fields = ("t_s", "x_m", "f_n")
+    for cls, name in ((M.McapLogger, "a.mcap"), (M.ProcessLogger, "b.mcap")):
+        with cls(tmp_path / name, station="op") as log:
+            rec = M.RecordChannel(log, "/op/trace", fields, title="mdteleop.T")
+            for i, r in enumerate(rows):
+                log.write_row(r, log_time_ns=1_000 + i)
+                if i % 4 == 0:
+                    rec.write((i * 1e-3, math.nan if i == 8 else 0.1 * i, -i), log_time_ns=1_000 + i)
+            if cls is M.ProcessLogger:
+                assert log.status()["writer"] == "running" and log.dropped == 0
+        if cls is M.ProcessLogger:
+            assert log.status() == {"messages": 25000, "dropped": 0, "queue_max_bytes": log.queue_max_bytes,
+                                    "queue_bound_bytes": M.LOG_QUEUE_DEFAULT_BYTES, "writer": "closed"}
+    a, b = (M.read_mcap(tmp_path / n) for n in ("a.mcap", "b.mcap"))
+    assert a["/op/command"] == b["/op/command"] and a["/op/trace"] == b["/op/trace"]  # same JSON, same times
+    back = M.read_rows(tmp_path / "b.mcap", "/op/command")
+    assert back.shape == (20000, MSG_LEN) and np.array_equal(back, np.array(rows))  # all of them, in order, bit-exact
+    seqs = [m.sequence for m in M.iter_mcap(tmp_path / "b.mcap", ["/op/command"])]
+    assert seqs == list(range(1, 20001))
+    trace = b["/op/trace"]
+    assert len(trace) == 5000 and trace[2]["x_m"] is None and trace[3]["f_n"] == -12
+
+
+def test_full_queue_drops_counts_and_keeps_the_order_of_what_it_keeps(tmp_path):
+    log = M.ProcessLogger(tmp_path / "q.mcap", station="top", max_backlog_bytes=M.LOG_QUEUE_MIN_BYTES)
+    os.kill(log._proc.pid, signal.SIGSTOP)  # a writer that does not keep up (the disk stalls)
+    try:
+        rows = _rows(60000)  # ~8 MiB of frames: more than the pipe and the 1 MiB queue hold
+        t0 = time.perf_counter()
+        for r in rows:
+            log.write_row(r)
+        per_row_us = (time.perf_counter() - t0) / len(rows) * 1e6
+        assert log.dropped > 0 and log.messages + log.dropped == 60000
+        assert log.queue_max_bytes <= M.LOG_QUEUE_MIN_BYTES
+        assert per_row_us < 200.0  # never waited for the writer (a blocked write would take seconds)
+    finally:
+        os.kill(log._proc.pid, signal.SIGCONT)
+    log.close()
+    assert M.is_complete(tmp_path / "q.mcap") and log.status()["writer"] == "closed"
+    back = M.read_rows(tmp_path / "q.mcap", "/op/command")
+    assert len(back) == log.messages  # every message not dropped arrived
+    seq = back[:, 1]
+    assert np.all(np.diff(seq) > 0) and seq[0] == 1  # in order; the dropped ones are a gap at the end of a burst
+
+
+def test_killed_writer_ends_in_a_defined_state(tmp_path):
+    log = M.ProcessLogger(tmp_path / "k.mcap", station="op")
+    for r in _rows(100):
+        log.write_row(r)
+    log.flush()
+    os.kill(log._proc.pid, signal.SIGKILL)
+    log._proc.wait(10)
+    t0 = time.perf_counter()
+    tele = Telemetry(1, 0.0, (0.0, 0.0, 0.1), (0.0, 0.0, 0.0), 1, 0.0, 0.0, 0).to_row()
+    for _ in range(2000):  # the loop goes on: nothing raises, nothing blocks
+        log.write_row(tele)
+        log.flush()
+    assert time.perf_counter() - t0 < 5.0
+    st = log.status()
+    assert "log writer process ended (killed by signal 9)" in st["writer"]
+    assert st["dropped"] >= 1999  # every message after the failure is counted
+    log.close(timeout_s=2.0)  # returns at once
+    assert log.closed and "killed by signal 9" in log.status()["writer"]
+    with pytest.raises(ValueError, match="closed"):
+        log.write_row(tele)
+
+
+def test_queue_bound_is_checked():
+    with pytest.raises(ValueError, match="log queue of 1024 bytes not in"):
+        M.ProcessLogger("unused.mcap", max_backlog_bytes=1024)
+    assert not os.path.exists("unused.mcap")

@@ -339,7 +339,7 @@ class Link:
             self._probe(now)  # after the whole batch: the validated path may be in it too
             self._timers(now)
         events, self._events = self._events, []
-        out_rows = np.concatenate(rows) if rows else np.zeros((0, MSG_LEN))
+        out_rows = rows[0] if len(rows) == 1 else np.concatenate(rows) if rows else np.zeros((0, MSG_LEN))
         return Inbox(out_rows, frames, arms, events, rtt)
 
     def _timers(self, now: float) -> None:

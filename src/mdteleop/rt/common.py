@@ -61,6 +61,8 @@ def finite_rows(rows):
 
     if len(rows) == 0:
         return rows, 0
+    if all(map(math.isfinite, rows.ravel().tolist())):  # the usual case, without numpy on a 1-3 row array
+        return rows, 0
     ok = np.isfinite(rows).all(axis=1)
     if ok.all():
         return rows, 0

@@ -1,8 +1,12 @@
 """Periodic real-time loop: monotonic deadlines, sleep-then-spin, skip-ahead on overrun.
 
 Tick ``k`` is due at ``t0 + k * period`` on ``time.perf_counter_ns`` (CLOCK_MONOTONIC on
-Linux). The loop sleeps until ``spin_s`` (200 µs) before a deadline and busy-waits the
-rest, which removes most of the sleep's wake-up latency. If a deadline has passed by more
+Linux). The loop sleeps until ``spin_s`` before a deadline and busy-waits the rest, which
+removes most of the sleep's wake-up latency. The default margin is 200 µs or a fifth of the
+period, whichever is less (50 µs at 4 kHz): with 200 µs at 4 kHz a tick of 50 µs leaves
+less than the margin, the loop never sleeps and busy-waits its core to the full, which on a
+two-core machine shared by OP, TOP and relay starves the relay (under SCHED_FIFO
+entirely). If a deadline has passed by more
 than ``late_tolerance`` (half a period) when the loop gets to it, the loop skips to the
 next deadline still in the future and counts the skipped ticks as missed: it never runs
 a burst of ticks to catch up. The callback receives the nominal time of its deadline
@@ -127,7 +131,7 @@ class RtLoop:
     """Periodic loop calling ``tick(t_s, tick_index)`` at ``rate_hz`` (1 kHz default; 4 kHz: ``RATE_4KHZ``).
 
     The callback returns False to stop (None or True continue). ``spin_s`` [s] is the
-    busy-wait margin before each deadline; ``late_tolerance`` (fraction of a period) how
+    busy-wait margin before each deadline (None: min(200 µs, period / 5)); ``late_tolerance`` (fraction of a period) how
     late a deadline may be run before it is skipped; ``stats_window`` the number of recent
     ticks kept for percentiles; ``disable_gc`` turns the cyclic garbage collector off while
     running (it is the main source of multi-millisecond pauses in Python).
@@ -138,7 +142,7 @@ class RtLoop:
         tick: Callable[[float, int], bool | None],
         rate_hz: float = RATE_1KHZ,
         *,
-        spin_s: float = 200e-6,
+        spin_s: float | None = None,
         late_tolerance: float = 0.5,
         realtime: bool = False,
         priority: int = 50,
@@ -147,6 +151,8 @@ class RtLoop:
     ) -> None:
         if not (np.isfinite(rate_hz) and 1.0 <= rate_hz <= 20000.0):
             raise ValueError(f"rate_hz={rate_hz} not in 1..20000 Hz")
+        if spin_s is None:
+            spin_s = min(200e-6, 0.2 / rate_hz) if np.isfinite(rate_hz) and rate_hz > 0 else 200e-6
         if not 0.0 <= spin_s <= 0.1:
             raise ValueError(f"spin_s={spin_s} not in 0..0.1 s")
         if not 0.0 <= late_tolerance < 1.0:

@@ -346,7 +346,8 @@ class OpRuntime:
             if changed:
                 rows = rows[:0]
             else:
-                rows = rows[rows[:, M.F_TYPE] != M.MSG_COMMAND]
+                if M.MSG_COMMAND in rows[:, M.F_TYPE].tolist():  # a TOP never sends commands: dropped
+                    rows = rows[rows[:, M.F_TYPE] != M.MSG_COMMAND]
                 self.tally.add_rows(rows)
                 self.model.add_rows(rows)
                 if self.log is not None:

@@ -301,23 +301,25 @@ class TopRuntime:
             if session_changed:  # rows of the old and the new session may be mixed in this tick
                 c.dropped_at_session_change += len(rows)
             else:
-                is_cmd = rows[:, M.F_TYPE] == M.MSG_COMMAND
-                cmd = rows[is_cmd]
-                c.unexpected_rows += len(rows) - len(cmd)
-                for r in cmd:
-                    self.clock_est.add_one_way(t_s, r[M.F_T_SEND])
-                log_cmd = self.log is not None
-                arm = cmd[:, M.C_ARM] != 0.0
-                if log_cmd:
+                # plain Python on the (usually one) row: numpy masks on tiny arrays cost microseconds each
+                cmd = rows
+                if any(t != M.MSG_COMMAND for t in rows[:, M.F_TYPE].tolist()):
+                    cmd = rows[rows[:, M.F_TYPE] == M.MSG_COMMAND]
+                    c.unexpected_rows += len(rows) - len(cmd)
+                for t_send in cmd[:, M.F_T_SEND].tolist():
+                    self.clock_est.add_one_way(t_s, t_send)
+                arm = [i for i, a in enumerate(cmd[:, M.C_ARM].tolist()) if a != 0.0]
+                if self.log is not None:
+                    decim = k % self.log_every == 0
                     for i in range(len(cmd)):
-                        if arm[i] or k % self.log_every == 0:
+                        if decim or i in arm:
                             self.log.write_row(cmd[i], topic=TOPIC_TOP_COMMAND_IN)
                 # an arm flag counts only inside the window an ARM request opened, and only once the
                 # clock offset is known, so the command that re-arms passed the age check
-                synced = self.station.p[0]["clock_synced"] != 0
-                if arm.any() and not (synced and self._arm_pending is not None and t_s <= self._arm_until_s):
+                if arm and not (self.station.p[0]["clock_synced"] != 0 and self._arm_pending is not None
+                                and t_s <= self._arm_until_s):
                     if int(self.station.st[0]["status"]) == TOPS.TOP_STOPPED:
-                        c.arm_flags_ignored += int(arm.sum())  # a flag that would have re-armed the robot
+                        c.arm_flags_ignored += len(arm)  # a flag that would have re-armed the robot
                     cmd[arm, M.C_ARM] = 0.0
         if t_s >= self._next_clock_s:
             self._next_clock_s = t_s + 0.1

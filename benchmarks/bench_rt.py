@@ -123,6 +123,9 @@ class _Logged:
     def __init__(self, sc) -> None:
         from mdteleop.net.mcaplog import ProcessLogger
 
+        # one long trial (a press held for a minute): the costs are those of a running trial
+        sc = sc.model_copy(update={"max_duration_s": 120.0, "operator": sc.operator.model_copy(update={"press_time_s": 60.0})})
+
         self.dir = tempfile.TemporaryDirectory()
         quiet = open(os.devnull, "w")  # noqa: SIM115
         d = Path(self.dir.name)

@@ -590,19 +590,18 @@ class TopRuntime:
     def _log_tick(self, t_s: float, k: int, out: np.ndarray, sense) -> None:
         log = self.log
         decim = k % self.log_every == 0
-        for r in out:
-            typ = int(r[M.F_TYPE])
-            if typ in (M.MSG_STIFFNESS, M.MSG_PLANE) or decim:
-                log.write_row(r)
+        if len(out):
+            for i, typ in enumerate(out[:, M.F_TYPE].tolist()):
+                if decim or typ == M.MSG_STIFFNESS or typ == M.MSG_PLANE:
+                    log.write_row(out[i])
         if decim:
-            s = self.station.st[0]
+            s = self.station.st[0].item()  # one call for the whole record; field access on it costs ~0.5 us each
             p = self.station.p[0]
+            i = _TRACE_IDX
             self._trace.write((
-                t_s, s["status"], s["armed"], s["have_cmd"], s["cmd_seq"], t_s - s["t_cmd_recv_s"],
-                sense.x_m[0], sense.x_m[1], sense.x_m[2], s["xr_x"], s["xr_y"], s["xr_z"],
-                s["fx"], s["fy"], s["fz"], s["fn_meas_n"], s["pen_m"], s["in_contact"], s["k_est_n_per_m"],
-                s["plane_valid"], s["d_m"], p["clock_offset_s"], p["clock_synced"],
-                s["ref_x"], s["ref_y"], s["ref_z"], s["ref_valid"], s["gap_s"],
+                t_s, s[i[0]], s[i[1]], s[i[2]], s[i[3]], t_s - s[i[4]],
+                sense.x_m[0], sense.x_m[1], sense.x_m[2], *[s[j] for j in i[5:]],
+                p["clock_offset_s"], p["clock_synced"], *[s[j] for j in _TRACE_IDX_TAIL],
             ))
         if decim and self._ranges is not None:
             rg = sense.ranges_m
@@ -660,6 +659,12 @@ class TopRuntime:
 
 
 _NO_ROWS = np.zeros((0, M.MSG_LEN))
+_TOP_IDX = {n: i for i, n in enumerate(TOPS.TOP_STATE.names)}
+# the /top/trace fields taken from the station's state record, in TOP_TRACE_FIELDS order
+_TRACE_IDX = tuple(_TOP_IDX[n] for n in ("status", "armed", "have_cmd", "cmd_seq", "t_cmd_recv_s", "xr_x", "xr_y", "xr_z",
+                                          "fx", "fy", "fz", "fn_meas_n", "pen_m", "in_contact", "k_est_n_per_m",
+                                          "plane_valid", "d_m"))
+_TRACE_IDX_TAIL = tuple(_TOP_IDX[n] for n in ("ref_x", "ref_y", "ref_z", "ref_valid", "gap_s"))
 
 
 def key_line(psk: bytes) -> str:

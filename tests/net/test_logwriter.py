@@ -94,3 +94,12 @@ def test_queue_bound_is_checked():
     with pytest.raises(ValueError, match="log queue of 1024 bytes not in"):
         M.ProcessLogger("unused.mcap", max_backlog_bytes=1024)
     assert not os.path.exists("unused.mcap")
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf, 99.0])
+def test_a_row_of_unknown_type_is_refused_in_one_line(tmp_path, bad):
+    with M.ProcessLogger(tmp_path / "u.mcap") as log:
+        row = np.zeros(MSG_LEN)
+        row[0] = bad
+        with pytest.raises(ValueError, match="unknown message type"):
+            log.write_row(row)

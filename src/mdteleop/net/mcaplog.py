@@ -767,7 +767,7 @@ class ProcessLogger(McapLogger):
         :meth:`McapLogger.write_row` for what the writer process makes of it."""
         vals = row.tolist() if hasattr(row, "tolist") else list(row)
         t_type = vals[F_TYPE]
-        key = (int(t_type) if t_type == t_type else -1, topic)
+        key = (int(t_type) if math.isfinite(t_type) else -1, topic)
         t = time.time_ns() if log_time_ns is None else int(log_time_ns)
         with self._lock:
             if self._closed:

@@ -144,23 +144,26 @@ class _Logged:
         self.cost_ns = {"OP": [], "TOP": []}
 
     def __call__(self, t_s: float, k: int) -> bool:
-        clock = time.perf_counter_ns
+        clock, cpu = time.perf_counter_ns, time.thread_time_ns
         t = t_s + self.k0 / self.rate_hz
-        a = clock()
+        a, ca = clock(), cpu()
         self.top.tick(t, k + self.k0)
-        b = clock()
+        b, cb = clock(), cpu()
         keep = self.op.tick(t, k + self.k0)
-        c = clock()
-        self.cost_ns["TOP"].append(b - a)
-        self.cost_ns["OP"].append(c - b)
+        c, cc = clock(), cpu()
+        self.cost_ns["TOP"].append((b - a, cb - ca))
+        self.cost_ns["OP"].append((c - b, cc - cb))
         return keep
 
     def report(self) -> None:
+        # wall time, and the thread's CPU time (what the tick itself consumed: on a shared machine
+        # the wall time also holds the time the thread waited for a core)
         for name, c in self.cost_ns.items():
-            a = np.asarray(c[20:], dtype=np.float64) * 1e-3
+            a = np.asarray(c[20:], dtype=np.float64).reshape(-1, 2) * 1e-3
             if a.size:
-                print(f"  {name:3s} tick cost [us]  p50 {np.percentile(a, 50):8.2f}  p99 {np.percentile(a, 99):8.2f}  "
-                      f"max {a.max():9.1f}")
+                w, u = a[:, 0], a[:, 1]
+                print(f"  {name:3s} tick cost [us]  wall p50 {np.percentile(w, 50):8.2f}  p99 {np.percentile(w, 99):8.2f}  "
+                      f"max {w.max():9.1f};  CPU p50 {np.percentile(u, 50):8.2f}  p99 {np.percentile(u, 99):8.2f}")
         for lg in self.logs:
             lg.close()
         print(f"  log messages: TOP {self.logs[0].messages}, OP {self.logs[1].messages}; dropped "

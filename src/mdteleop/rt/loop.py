@@ -1,8 +1,12 @@
 """Periodic real-time loop: monotonic deadlines, sleep-then-spin, skip-ahead on overrun.
 
 Tick ``k`` is due at ``t0 + k * period`` on ``time.perf_counter_ns`` (CLOCK_MONOTONIC on
-Linux). The loop sleeps until ``spin_s`` (200 µs) before a deadline and busy-waits the
-rest, which removes most of the sleep's wake-up latency. If a deadline has passed by more
+Linux). The loop sleeps until ``spin_s`` before a deadline and busy-waits the rest, which
+removes most of the sleep's wake-up latency. The default margin is 200 µs or a fifth of the
+period, whichever is less (50 µs at 4 kHz): with 200 µs at 4 kHz a tick of 50 µs leaves
+less than the margin, the loop never sleeps and busy-waits its core to the full, which on a
+two-core machine shared by OP, TOP and relay starves the relay (under SCHED_FIFO
+entirely). If a deadline has passed by more
 than ``late_tolerance`` (half a period) when the loop gets to it, the loop skips to the
 next deadline still in the future and counts the skipped ticks as missed: it never runs
 a burst of ticks to catch up. The callback receives the nominal time of its deadline
@@ -11,7 +15,11 @@ a burst of ticks to catch up. The callback receives the nominal time of its dead
 Statistics (:class:`LoopStats`): *lateness* = start of the callback - its deadline;
 *period jitter* = |interval between consecutive callback starts - interval between
 their deadlines| (one period unless ticks were skipped); *step cost* =
-duration of the callback. Percentiles cover the last ``stats_window`` ticks; counts and
+duration of the callback; *shortest interval* between two callback starts and *longest
+burst*, the longest run of consecutive callbacks started less than half a period after the
+previous one. A catch-up burst after a stall would make it as long as the stall in ticks;
+without one it stays at most 1 (a tick preempted between its deadline check and its start
+runs late, and the next one then runs on time, closer to it). Percentiles cover the last ``stats_window`` ticks; counts and
 maxima cover the whole run.
 
 Real-time scheduling: with ``realtime=True`` the loop asks for ``SCHED_FIFO`` (priority
@@ -96,6 +104,8 @@ class LoopStats:
     cost_max_us: float
     realtime: bool  # SCHED_FIFO was granted
     gap_max_ms: float = float("nan")  # longest time between two callbacks that ran [ms]: the worst stall
+    interval_min_us: float = float("nan")  # shortest time between two callback starts [us]
+    burst_max: int = 0  # longest run of consecutive callbacks started < half a period apart: no burst after a stall
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -107,7 +117,8 @@ class LoopStats:
             f"period jitter p50 {self.jitter_p50_us:.1f} p99 {self.jitter_p99_us:.1f} p99.9 {self.jitter_p999_us:.1f} "
             f"max {self.jitter_max_us:.1f} us; lateness p99 {self.lateness_p99_us:.1f} max {self.lateness_max_us:.1f} us; "
             f"step cost p50 {self.cost_p50_us:.1f} p99 {self.cost_p99_us:.1f} us; "
-            f"longest gap {self.gap_max_ms:.1f} ms"
+            f"longest gap {self.gap_max_ms:.1f} ms, shortest interval {self.interval_min_us:.1f} us, "
+            f"longest burst {self.burst_max}"
             f"{'; SCHED_FIFO' if self.realtime else ''}"
         )
 
@@ -120,7 +131,7 @@ class RtLoop:
     """Periodic loop calling ``tick(t_s, tick_index)`` at ``rate_hz`` (1 kHz default; 4 kHz: ``RATE_4KHZ``).
 
     The callback returns False to stop (None or True continue). ``spin_s`` [s] is the
-    busy-wait margin before each deadline; ``late_tolerance`` (fraction of a period) how
+    busy-wait margin before each deadline (None: min(200 µs, period / 5)); ``late_tolerance`` (fraction of a period) how
     late a deadline may be run before it is skipped; ``stats_window`` the number of recent
     ticks kept for percentiles; ``disable_gc`` turns the cyclic garbage collector off while
     running (it is the main source of multi-millisecond pauses in Python).
@@ -131,7 +142,7 @@ class RtLoop:
         tick: Callable[[float, int], bool | None],
         rate_hz: float = RATE_1KHZ,
         *,
-        spin_s: float = 200e-6,
+        spin_s: float | None = None,
         late_tolerance: float = 0.5,
         realtime: bool = False,
         priority: int = 50,
@@ -140,6 +151,8 @@ class RtLoop:
     ) -> None:
         if not (np.isfinite(rate_hz) and 1.0 <= rate_hz <= 20000.0):
             raise ValueError(f"rate_hz={rate_hz} not in 1..20000 Hz")
+        if spin_s is None:
+            spin_s = min(200e-6, 0.2 / rate_hz) if np.isfinite(rate_hz) and rate_hz > 0 else 200e-6
         if not 0.0 <= spin_s <= 0.1:
             raise ValueError(f"spin_s={spin_s} not in 0..0.1 s")
         if not 0.0 <= late_tolerance < 1.0:
@@ -169,6 +182,9 @@ class RtLoop:
         self._max_jit = 0
         self._max_cost = 0
         self._max_gap = 0
+        self._min_interval = 1 << 62
+        self._burst = 0
+        self._burst_max = 0
         self._njit = 0
         self._elapsed_ns = 0
         self._rt_granted = False
@@ -200,6 +216,7 @@ class RtLoop:
         period = self.period_ns
         spin = self.spin_ns
         late = self.late_ns
+        half_period = period // 2
         n = self._n
         lat_a, jit_a, cost_a = self._lat, self._jit, self._cost
         tick = self.tick
@@ -244,8 +261,17 @@ class RtLoop:
                 if prev_start is not None:
                     # jitter compares consecutive callbacks that ran (skipped deadlines are counted as
                     # missed); the gap says how long the station did not run at all
-                    if start - prev_start > self._max_gap:
-                        self._max_gap = start - prev_start
+                    interval = start - prev_start
+                    if interval > self._max_gap:
+                        self._max_gap = interval
+                    if interval < self._min_interval:
+                        self._min_interval = interval
+                    if interval < half_period:
+                        self._burst += 1
+                        if self._burst > self._burst_max:
+                            self._burst_max = self._burst
+                    else:
+                        self._burst = 0
                     j = abs((start - prev_start) - (deadline - prev_deadline))
                     jit_a[self._njit % n] = j
                     self._njit += 1
@@ -293,6 +319,8 @@ class RtLoop:
             cost_max_us=self._max_cost * 1e-3 if m else float("nan"),
             realtime=self._rt_granted,
             gap_max_ms=self._max_gap * 1e-6 if mj else float("nan"),
+            interval_min_us=self._min_interval * 1e-3 if mj else float("nan"),
+            burst_max=self._burst_max,
         )
 
 

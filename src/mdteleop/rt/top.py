@@ -60,7 +60,17 @@ from mdteleop.net.mcaplog import McapLogger, RecordChannel
 from mdteleop.net.protocol import key_fingerprint
 from mdteleop.net.udp import UdpEndpoint
 from mdteleop.rt.clock import ClockOffsetEstimator
-from mdteleop.rt.common import LoopDriver, Reporter, StopSignals, finite_limited, finite_rows, finite_vec, warm_up_stations
+from mdteleop.rt.common import (
+    LogWatch,
+    LoopDriver,
+    Reporter,
+    StopSignals,
+    finite_limited,
+    finite_rows,
+    finite_vec,
+    log_status,
+    warm_up_stations,
+)
 from mdteleop.rt.loop import LoopStats
 from mdteleop.rt.robots import RobotBackend, SimulatedRobot
 from mdteleop.rt.session import SessionPolicy, TopLimits, session_config
@@ -192,6 +202,7 @@ class TopRuntime:
         self._robot_note_s = -math.inf
         self._trace: RecordChannel | None = None
         self._ranges: RecordChannel | None = None
+        self._log_watch = LogWatch(self.reporter, log)
         if log is not None:
             self._trace = RecordChannel(log, TOPIC_TOP_TRACE, TOP_TRACE_FIELDS, title="mdteleop.TopTrace",
                                         description="TOP station per tick: status (0 running, 1 hold, 2 safe stop), "
@@ -253,6 +264,9 @@ class TopRuntime:
         d.update({f"rt_{k}": v for k, v in self.counters.__dict__.items()})
         if self.video is not None:
             d.update(self.video.counters())
+        lg = log_status(self.log)
+        if lg is not None:
+            d.update({f"log_{k}": v for k, v in lg.items()})
         d.update({f"endpoint_{k}": v for k, v in self.endpoint.counters.as_dict().items()})
         d.update({f"link_{k}": v for k, v in self.link.counters.as_dict().items()})
         return d
@@ -287,23 +301,25 @@ class TopRuntime:
             if session_changed:  # rows of the old and the new session may be mixed in this tick
                 c.dropped_at_session_change += len(rows)
             else:
-                is_cmd = rows[:, M.F_TYPE] == M.MSG_COMMAND
-                cmd = rows[is_cmd]
-                c.unexpected_rows += len(rows) - len(cmd)
-                for r in cmd:
-                    self.clock_est.add_one_way(t_s, r[M.F_T_SEND])
-                log_cmd = self.log is not None
-                arm = cmd[:, M.C_ARM] != 0.0
-                if log_cmd:
+                # plain Python on the (usually one) row: numpy masks on tiny arrays cost microseconds each
+                cmd = rows
+                if any(t != M.MSG_COMMAND for t in rows[:, M.F_TYPE].tolist()):
+                    cmd = rows[rows[:, M.F_TYPE] == M.MSG_COMMAND]
+                    c.unexpected_rows += len(rows) - len(cmd)
+                for t_send in cmd[:, M.F_T_SEND].tolist():
+                    self.clock_est.add_one_way(t_s, t_send)
+                arm = [i for i, a in enumerate(cmd[:, M.C_ARM].tolist()) if a != 0.0]
+                if self.log is not None:
+                    decim = k % self.log_every == 0
                     for i in range(len(cmd)):
-                        if arm[i] or k % self.log_every == 0:
+                        if decim or i in arm:
                             self.log.write_row(cmd[i], topic=TOPIC_TOP_COMMAND_IN)
                 # an arm flag counts only inside the window an ARM request opened, and only once the
                 # clock offset is known, so the command that re-arms passed the age check
-                synced = self.station.p[0]["clock_synced"] != 0
-                if arm.any() and not (synced and self._arm_pending is not None and t_s <= self._arm_until_s):
+                if arm and not (self.station.p[0]["clock_synced"] != 0 and self._arm_pending is not None
+                                and t_s <= self._arm_until_s):
                     if int(self.station.st[0]["status"]) == TOPS.TOP_STOPPED:
-                        c.arm_flags_ignored += int(arm.sum())  # a flag that would have re-armed the robot
+                        c.arm_flags_ignored += len(arm)  # a flag that would have re-armed the robot
                     cmd[arm, M.C_ARM] = 0.0
         if t_s >= self._next_clock_s:
             self._next_clock_s = t_s + 0.1
@@ -574,19 +590,18 @@ class TopRuntime:
     def _log_tick(self, t_s: float, k: int, out: np.ndarray, sense) -> None:
         log = self.log
         decim = k % self.log_every == 0
-        for r in out:
-            typ = int(r[M.F_TYPE])
-            if typ in (M.MSG_STIFFNESS, M.MSG_PLANE) or decim:
-                log.write_row(r)
+        if len(out):
+            for i, typ in enumerate(out[:, M.F_TYPE].tolist()):
+                if decim or typ == M.MSG_STIFFNESS or typ == M.MSG_PLANE:
+                    log.write_row(out[i])
         if decim:
-            s = self.station.st[0]
+            s = self.station.st[0].item()  # one call for the whole record; field access on it costs ~0.5 us each
             p = self.station.p[0]
+            i = _TRACE_IDX
             self._trace.write((
-                t_s, s["status"], s["armed"], s["have_cmd"], s["cmd_seq"], t_s - s["t_cmd_recv_s"],
-                sense.x_m[0], sense.x_m[1], sense.x_m[2], s["xr_x"], s["xr_y"], s["xr_z"],
-                s["fx"], s["fy"], s["fz"], s["fn_meas_n"], s["pen_m"], s["in_contact"], s["k_est_n_per_m"],
-                s["plane_valid"], s["d_m"], p["clock_offset_s"], p["clock_synced"],
-                s["ref_x"], s["ref_y"], s["ref_z"], s["ref_valid"], s["gap_s"],
+                t_s, s[i[0]], s[i[1]], s[i[2]], s[i[3]], t_s - s[i[4]],
+                sense.x_m[0], sense.x_m[1], sense.x_m[2], *[s[j] for j in i[5:]],
+                p["clock_offset_s"], p["clock_synced"], *[s[j] for j in _TRACE_IDX_TAIL],
             ))
         if decim and self._ranges is not None:
             rg = sense.ranges_m
@@ -595,6 +610,7 @@ class TopRuntime:
         if t_s >= self._next_state_s:
             self._next_state_s = t_s + 0.1
             log.write_json(TOPIC_TOP_STATE, self.snapshot())
+            self._log_watch.check(t_s)
 
     # ---- whole run
 
@@ -643,6 +659,12 @@ class TopRuntime:
 
 
 _NO_ROWS = np.zeros((0, M.MSG_LEN))
+_TOP_IDX = {n: i for i, n in enumerate(TOPS.TOP_STATE.names)}
+# the /top/trace fields taken from the station's state record, in TOP_TRACE_FIELDS order
+_TRACE_IDX = tuple(_TOP_IDX[n] for n in ("status", "armed", "have_cmd", "cmd_seq", "t_cmd_recv_s", "xr_x", "xr_y", "xr_z",
+                                          "fx", "fy", "fz", "fn_meas_n", "pen_m", "in_contact", "k_est_n_per_m",
+                                          "plane_valid", "d_m"))
+_TRACE_IDX_TAIL = tuple(_TOP_IDX[n] for n in ("ref_x", "ref_y", "ref_z", "ref_valid", "gap_s"))
 
 
 def key_line(psk: bytes) -> str:

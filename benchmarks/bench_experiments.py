@@ -6,7 +6,8 @@ trials) and Experiment B with 100 simulated subjects × 16 rounds (1,600 trials)
 does, into a fresh temporary directory, and prints for each the wall time of the sweep
 (pool start, trials, persistence, consolidation), the simulated seconds, the real-time
 factor (simulated seconds / wall seconds), the time to write the figures and the report,
-and the totals. Target: both sweeps together within 60 s on a 2-core machine.
+and the totals. Targets on a 2-core machine: both sweeps together within 4 s wall, both
+figures-and-report steps together within 2 s.
 
 ``--profile`` also splits the per-trial cost, serially in this process, over a sample of
 conditions: scenario construction (pydantic), ``run_trial`` set-up (records, channels,
@@ -129,10 +130,11 @@ def main() -> None:
     sweep = sum(r["sweep_s"] for r in results)
     sim = sum(r["sim_s"] for r in results)
     report = sum(r["report_s"] for r in results)
-    verdict = "met" if sweep <= 60.0 else "MISSED"
+    verdict = "met" if sweep <= 4.0 else "MISSED"
+    verdict_report = "met" if report <= 2.0 else "MISSED"
     print(f"total: {sum(r['trials'] for r in results)} trials, sweeps {sweep:.2f} s wall "
-          f"(target <= 60 s: {verdict}), aggregate real-time factor {sim / sweep:.0f}x; "
-          f"with figures and reports {sweep + report:.2f} s")
+          f"(target <= 4 s: {verdict}), aggregate real-time factor {sim / sweep:.0f}x; "
+          f"figures and reports {report:.2f} s (target <= 2 s: {verdict_report})")
     if args.profile:
         print("per-trial cost (serial, this process):")
         profile()

@@ -5,7 +5,10 @@ Prints
       ``OpStation.step`` as the real-time runtime does (target: <= 5 µs median, so the
       loop can run at 4 kHz), and the same ``op_step`` inside compiled code;
   (b) the real-time factor of a 5 s trial after warm-up: simulated seconds per wall
-      second of ``run_trial`` (all of it: setup, compiled loop, metrics), target >= 1000.
+      second of ``run_trial`` (all of it: setup, compiled loop, metrics), as a sweep runs it
+      (``record=False``; target >= 4000x) and with the full time series (``record=True``,
+      what ``simulate --plot`` uses); and the compiled loop's time per tick (the loop call's
+      wall time, argument passing included, over the ticks run; target <= 150 ns).
 
 Run: ``python benchmarks/bench_sim.py`` (after ``pip install -e .``).
 """
@@ -58,10 +61,11 @@ def bench_op_step(n: int = 50_000) -> tuple[float, float, float]:
     return float(np.median(times)), float(np.percentile(times, 99)), per_compiled
 
 
-def bench_trial(reps: int = 30) -> tuple[float, float, float]:
+def bench_trial(record: bool, reps: int = 101) -> tuple[float, float, float]:
+    """(simulated seconds, real-time factor of run_trial, compiled loop ns per tick)."""
     # a trial that lasts 5 s of simulated time: slow approach (10 cm/s) and a long press
     sc = Scenario.model_validate({"max_duration_s": 5.0, "operator": {"velocity_m_per_s": 0.1, "press_time_s": 3.0}})
-    R.run_trial(sc)  # warm-up: compile or load the cached loop
+    R.run_trial(sc, record=record)  # warm-up: compile or load the cached loop
     walls = []
     loop_walls = []
     orig = R._loop
@@ -76,21 +80,25 @@ def bench_trial(reps: int = 30) -> tuple[float, float, float]:
         t0 = time.perf_counter()
         R._loop = timed
         try:
-            res = R.run_trial(sc)
+            res = R.run_trial(sc, record=record)
         finally:
             R._loop = orig
         walls.append(time.perf_counter() - t0)
     sim_s = res.metrics["duration_s"]
-    return sim_s, sim_s / statistics.median(walls), sim_s / statistics.median(loop_walls)
+    ticks = round(sim_s / sc.dt_s)
+    return sim_s, sim_s / statistics.median(walls), statistics.median(loop_walls) / ticks * 1e9
 
 
 def main() -> None:
     med, p99, comp = bench_op_step()
     print(f"OP step (OpStation.step from Python): median {med:.2f} µs, p99 {p99:.2f} µs  (target <= 5 µs median)")
     print(f"OP step (op_step inside compiled code): {comp * 1e3:.0f} ns")
-    sim_s, rtf, rtf_loop = bench_trial()
-    print(f"trial of {sim_s:.2f} s simulated: real-time factor {rtf:.0f}x for run_trial "
-          f"(compiled loop alone {rtf_loop:.0f}x)  (target >= 1000x)")
+    for record in (False, True):
+        sim_s, rtf, ns_tick = bench_trial(record)
+        what = "record=True (full time series)" if record else "record=False (as in a sweep)"
+        target = "" if record else "  (targets: >= 4000x, <= 150 ns per tick)"
+        print(f"trial of {sim_s:.2f} s simulated, {what}: real-time factor {rtf:.0f}x for run_trial, "
+              f"compiled loop {ns_tick:.0f} ns per tick{target}")
 
 
 if __name__ == "__main__":

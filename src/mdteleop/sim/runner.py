@@ -2,8 +2,11 @@
 
 ``run_trial(scenario)`` builds every record and array from a validated ``Scenario``,
 runs the whole trial in one compiled loop over integer ticks, and returns a
-``TrialResult`` with the recorded time series and the metrics of SPEC §6. The loop calls
-the very same ``op_step``/``top_step`` the real-time runtime uses.
+``TrialResult`` with the metrics of SPEC §6 and, with ``record=True``, the recorded time
+series. The loop calls the very same ``op_step``/``top_step`` the real-time runtime uses.
+The metrics' reductions over the ticks are streamed inside the loop
+(``metrics.summary_tick``); the time series is recorded only when asked for (an empty
+``rec`` records nothing), through the same loop.
 
 Order within tick k (time t = k dt):
   1. channels deliver what is due at k (backward -> OP inbox, forward -> TOP inbox);
@@ -36,6 +39,7 @@ from mdteleop.core.estimation import new_rls
 from mdteleop.core.geometry import plane_basis
 from mdteleop.core.records import make_record
 from mdteleop.sim import channel as C
+from mdteleop.sim import metrics as SM
 from mdteleop.sim import operator as O
 from mdteleop.sim import world as W
 from mdteleop.stations import op as OPS
@@ -92,6 +96,37 @@ def _send(msg_type: int, src, i: int, ch_p0, ch_s0, ch_w0, ch_c0, ch_p1, ch_s1, 
         C.channel_send(ch_p3, ch_s3, ch_w3, ch_c3, r3, tick, src, i)
 
 
+@njit(cache=True, error_model="numpy", inline="always")
+def _record(rec, k: int, t: float, dt: float, ops, tps, ws, os_) -> None:
+    """Row k of the recording: the values of tick k (columns R_*)."""
+    rec[k, R_T] = t
+    rec[k, R_FM], rec[k, R_FM + 1], rec[k, R_FM + 2] = ops.fx, ops.fy, ops.fz
+    rec[k, R_FE], rec[k, R_FE + 1], rec[k, R_FE + 2] = ws.fe_x, ws.fe_y, ws.fe_z
+    rec[k, R_SIGMA] = ops.sigma_m
+    rec[k, R_D_RENDER] = ops.d_m - ops.sigma_m
+    rec[k, R_K] = ops.k_n_per_m
+    rec[k, R_PEN] = ops.pen_m
+    rec[k, R_JUMP] = ops.jump_n
+    rec[k, R_VCONTACT] = ops.video_contact
+    rec[k, R_VX], rec[k, R_VX + 1], rec[k, R_VX + 2] = ops.video_x, ops.video_y, ops.video_z
+    rec[k, R_DELAY] = ops.delay_est_s
+    rec[k, R_TOP_CONTACT] = tps.in_contact
+    rec[k, R_ENERGY] = ops.energy_j
+    rec[k, R_XH], rec[k, R_XH + 1], rec[k, R_XH + 2] = os_.xh_x, os_.xh_y, os_.xh_z
+    rec[k, R_PHASE] = os_.phase
+    rec[k, R_K_EST] = tps.k_est_n_per_m
+    rec[k, R_FN_MEAS] = tps.fn_meas_n
+    rec[k, R_V_CAPTURE] = ops.video_t_capture_s if ops.video_seq >= 0.0 else -1.0
+    rec[k, R_LINK] = ops.link_gain
+    rec[k, R_TOP_STATUS] = tps.status
+    rec[k, R_SLAVE_PEN] = ws.pen_m
+    rec[k, R_FM_NORM] = math.sqrt(ops.fx * ops.fx + ops.fy * ops.fy + ops.fz * ops.fz)
+    rec[k, R_FE_NORM] = math.sqrt(ws.fe_x * ws.fe_x + ws.fe_y * ws.fe_y + ws.fe_z * ws.fe_z)
+    if k > 0:
+        rec[k, R_FM_RATE] = math.sqrt((ops.fx - rec[k - 1, R_FM]) ** 2 + (ops.fy - rec[k - 1, R_FM + 1]) ** 2
+                                      + (ops.fz - rec[k - 1, R_FM + 2]) ** 2) / dt
+
+
 @njit(cache=True, error_model="numpy", _nrt=False)
 def _loop(
     n_ticks: int, dt: float, settle_ticks: int,
@@ -102,7 +137,7 @@ def _loop(
     ch_p0, ch_s0, ch_w0, ch_c0, ch_p1, ch_s1, ch_w1, ch_c1,
     ch_p2, ch_s2, ch_w2, ch_c2, ch_p3, ch_s3, ch_w3, ch_c3,
     rng_c0, rng_c1, rng_c2, rng_c3, rng_w, rng_o,
-    rec,
+    summ, rec,
 ) -> int:
     ws = w_st[0]
     wq = w_p[0]
@@ -110,6 +145,7 @@ def _loop(
     ops = op_st[0]
     tps = top_st[0]
     done_tick = -1
+    record = rec.shape[0] > 0
     k = 0
     while k < n_ticks:
         t = k * dt
@@ -121,8 +157,9 @@ def _loop(
         n_top = C.channel_deliver(ch_s0, ch_w0, ch_c0, k, top_in, 0)
         # the device reading and slave state of tick k, as the stations see them, are recorded
         # (the integrations below move them on to k + 1)
-        rec[k, R_XM], rec[k, R_XM + 1], rec[k, R_XM + 2] = ws.xm_x, ws.xm_y, ws.xm_z
-        rec[k, R_VM], rec[k, R_VM + 1], rec[k, R_VM + 2] = ws.vm_x, ws.vm_y, ws.vm_z
+        if record:
+            rec[k, R_XM], rec[k, R_XM + 1], rec[k, R_XM + 2] = ws.xm_x, ws.xm_y, ws.xm_z
+            rec[k, R_VM], rec[k, R_VM + 1], rec[k, R_VM + 2] = ws.vm_x, ws.vm_y, ws.vm_z
         # 2. OP
         n_out = OPS.op_step(op_st, op_p, kmap, hist, op_in, n_op, op_out,
                             ws.xm_x, ws.xm_y, ws.xm_z, ws.vm_x, ws.vm_y, ws.vm_z, t)
@@ -140,36 +177,14 @@ def _loop(
         for i in range(n_out):
             _send(int(top_out[i, M.F_TYPE]), top_out, i, ch_p0, ch_s0, ch_w0, ch_c0, ch_p1, ch_s1, ch_w1, ch_c1,
                   ch_p2, ch_s2, ch_w2, ch_c2, ch_p3, ch_s3, ch_w3, ch_c3, rng_c0, rng_c1, rng_c2, rng_c3, k)
-        rec[k, R_XS], rec[k, R_XS + 1], rec[k, R_XS + 2] = ws.xs_x, ws.xs_y, ws.xs_z
+        if record:
+            rec[k, R_XS], rec[k, R_XS + 1], rec[k, R_XS + 2] = ws.xs_x, ws.xs_y, ws.xs_z
         # 5. slave
         W.slave_integrate(ws, wq, env_k, tps.fx, tps.fy, tps.fz)
-        # record
-        rec[k, R_T] = t
-        rec[k, R_FM], rec[k, R_FM + 1], rec[k, R_FM + 2] = ops.fx, ops.fy, ops.fz
-        rec[k, R_FE], rec[k, R_FE + 1], rec[k, R_FE + 2] = ws.fe_x, ws.fe_y, ws.fe_z
-        rec[k, R_SIGMA] = ops.sigma_m
-        rec[k, R_D_RENDER] = ops.d_m - ops.sigma_m
-        rec[k, R_K] = ops.k_n_per_m
-        rec[k, R_PEN] = ops.pen_m
-        rec[k, R_JUMP] = ops.jump_n
-        rec[k, R_VCONTACT] = ops.video_contact
-        rec[k, R_VX], rec[k, R_VX + 1], rec[k, R_VX + 2] = ops.video_x, ops.video_y, ops.video_z
-        rec[k, R_DELAY] = ops.delay_est_s
-        rec[k, R_TOP_CONTACT] = tps.in_contact
-        rec[k, R_ENERGY] = ops.energy_j
-        rec[k, R_XH], rec[k, R_XH + 1], rec[k, R_XH + 2] = os_.xh_x, os_.xh_y, os_.xh_z
-        rec[k, R_PHASE] = os_.phase
-        rec[k, R_K_EST] = tps.k_est_n_per_m
-        rec[k, R_FN_MEAS] = tps.fn_meas_n
-        rec[k, R_V_CAPTURE] = ops.video_t_capture_s if ops.video_seq >= 0.0 else -1.0
-        rec[k, R_LINK] = ops.link_gain
-        rec[k, R_TOP_STATUS] = tps.status
-        rec[k, R_SLAVE_PEN] = ws.pen_m
-        rec[k, R_FM_NORM] = math.sqrt(ops.fx * ops.fx + ops.fy * ops.fy + ops.fz * ops.fz)
-        rec[k, R_FE_NORM] = math.sqrt(ws.fe_x * ws.fe_x + ws.fe_y * ws.fe_y + ws.fe_z * ws.fe_z)
-        if k > 0:
-            rec[k, R_FM_RATE] = math.sqrt((ops.fx - rec[k - 1, R_FM]) ** 2 + (ops.fy - rec[k - 1, R_FM + 1]) ** 2
-                                          + (ops.fz - rec[k - 1, R_FM + 2]) ** 2) / dt
+        SM.summary_tick(summ, k, ops.fx, ops.fy, ops.fz, ops.video_contact, ops.sigma_m, ops.jump_n,
+                        ws.fe_x, ws.fe_y, ws.fe_z)
+        if record:
+            _record(rec, k, t, dt, ops, tps, ws, os_)
         k += 1
         if os_.done != 0:
             if done_tick < 0:
@@ -181,7 +196,8 @@ def _loop(
 
 @dataclass
 class TrialResult:
-    """Recorded time series (``rec``, columns R_*) and per-trial data of one run."""
+    """Recorded time series (``rec``, columns R_*; no rows unless recorded) and per-trial
+    data of one run."""
 
     scenario: Scenario
     rec: np.ndarray
@@ -317,9 +333,7 @@ def top_cells(sc: Scenario) -> np.ndarray:
 
 
 def run_trial(sc: Scenario, record: bool = True) -> TrialResult:
-    """Run one trial; returns the recording and the metrics (SPEC §6)."""
-    from mdteleop.sim.metrics import compute_metrics
-
+    """Run one trial; returns the metrics (SPEC §6) and, with ``record``, the time series."""
     pr = build_params(sc)
     dt = sc.dt_s
     n_ticks = int(round(sc.max_duration_s / dt))
@@ -358,7 +372,8 @@ def run_trial(sc: Scenario, record: bool = True) -> TrialResult:
     perc_buf = np.zeros(max(2, int(sc.operator.perception_delay_s / dt) + 2))
     # channels
     chans = [C.ChannelBuffers(p) for p in pr["channels"]]
-    rec = np.zeros((n_ticks, N_REC))
+    rec = np.zeros((n_ticks if record else 0, N_REC))
+    summ = SM.new_summary()
     cargs = []
     for c in chans:
         cargs += [c.p, c.st, c.wheel, c.count]
@@ -367,7 +382,7 @@ def run_trial(sc: Scenario, record: bool = True) -> TrialResult:
                   top_st, pr["top"], cells, rls, fitbuf, geom, top_in, top_out,
                   w_st, pr["world"], env_k, cam_q, ranges, frame,
                   o_st, pr["operator"], targets, categories, results, perc_buf,
-                  *cargs, *rngs, rec)
+                  *cargs, *rngs, summ, rec)
     rec = rec[:n_run]
     packets = {}
     for name, c in zip(M.STREAM_NAMES, chans):
@@ -380,8 +395,8 @@ def run_trial(sc: Scenario, record: bool = True) -> TrialResult:
                          "duplicated": int(s["duplicated"]), "overflow": int(s["overflow"])}
     true_k = true_stiffness(sc, targets)  # ground truth for identification errors
     o = o_st[0]
-    res = TrialResult(scenario=sc, rec=rec if record else rec[:0], touches=results, targets=targets,
-                      true_k=true_k, packets=packets, top_cells=cells.copy(), op_map=kmap.copy(),
+    res = TrialResult(scenario=sc, rec=rec, touches=results, targets=targets,
+                      true_k=true_k, packets=packets, top_cells=cells, op_map=kmap,
                       operator_done_s=float(o["t_done_s"]) if o["done"] else math.nan)
-    res.metrics = compute_metrics(res, rec)
+    res.metrics = SM.metrics_from_summary(res, summ, n_run, float(op_st[0]["energy_j"]))
     return res

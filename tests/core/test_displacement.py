@@ -82,3 +82,44 @@ def test_contact_rules():
     # to hide it (the model changed, not the shift), so x_limit = 0 stays MMT
     assert apply_contact_rules(0.0, 0.0, False, 0.03, 0.01) == 0.0
     assert apply_contact_rules(0.01, 0.015, False, 0.03, 0.01) == 0.015  # neither grows nor falls
+
+
+def _history_at_bisect(hist, head, count, t_s):
+    """The plain binary search over the whole ring (the reference for ``history_at``)."""
+    n = hist.shape[0]
+    if count == 0:
+        return 0.0, 0.0, 0.0
+    if t_s >= hist[head, 3]:
+        return tuple(hist[head, :3])
+    old = (head - count + 1) % n
+    if t_s <= hist[old, 3]:
+        return tuple(hist[old, :3])
+    lo, hi = 0, count - 1
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        if hist[(head - mid) % n, 3] > t_s:
+            lo = mid
+        else:
+            hi = mid
+    a, b = (head - lo) % n, (head - hi) % n
+    ta, tb = hist[a, 3], hist[b, 3]
+    if not (ta > tb):
+        return tuple(hist[b, :3])
+    f = (ta - t_s) / (ta - tb)
+    return tuple(hist[a, :3] + f * (hist[b, :3] - hist[a, :3]))
+
+
+@given(st.integers(2, 40), st.integers(1, 120), st.lists(st.sampled_from([0.0, 0.001, 0.001, 0.001, 0.003, 0.05]),
+                                                          min_size=120, max_size=120),
+       st.lists(st.floats(-0.2, 0.3), min_size=1, max_size=20))
+def test_history_at_equals_a_plain_binary_search(n, pushes, steps, queries):
+    """Regular, irregular (missed ticks) and repeated sample times, wrapped rings: the search
+    started from the predicted age finds the same pair as a plain bisection, bit for bit."""
+    h = new_history(n)
+    head, count, t = -1, 0, 0.0
+    for i in range(pushes):
+        t += steps[i]
+        head, count = history_push(h, head, count, t, math.sin(i), float(i), -0.5 * i)
+    for q in queries:
+        t_s = t - q
+        assert history_at(h, head, count, t_s) == _history_at_bisect(h, head, count, t_s)

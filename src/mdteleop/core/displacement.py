@@ -26,6 +26,8 @@ import math
 import numpy as np
 from numba import njit
 
+from mdteleop.core.ring import ring_next, ring_wrap
+
 
 def new_history(n_samples: int) -> np.ndarray:
     """Ring buffer for ``n_samples`` master samples, shape (n_samples, 4): x, y, z [m], t [s]."""
@@ -39,7 +41,7 @@ def history_push(hist: np.ndarray, head: int, count: int, t_s: float, x: float, 
     ``head`` indexes the newest row.
     """
     n = hist.shape[0]
-    head = (head + 1) % n
+    head = ring_next(head, n)
     hist[head, 0] = x
     hist[head, 1] = y
     hist[head, 2] = z
@@ -56,27 +58,39 @@ def history_at(hist: np.ndarray, head: int, count: int, t_s: float) -> tuple[flo
     Indexed by time, not by sample count: a real-time station that misses ticks holds
     fewer samples per second, and ``x_m(t - T)`` must still be ``T`` seconds back (Eq. 4).
     Clamped to the newest and to the oldest sample held (right after start-up the lag is
-    shorter). Binary search over the ring: O(log N).
+    shorter). Binary search over the ring, O(log N), started from the samples around the age
+    that the mean sample spacing predicts: at a fixed rate that age is right (give or take
+    one for rounding), and the search ends at once. The pair found is the same either way:
+    times never decrease, so only one pair of neighbours brackets ``t_s``.
     """
     n = hist.shape[0]
     if count == 0:
         return 0.0, 0.0, 0.0
     if t_s >= hist[head, 3]:
         return hist[head, 0], hist[head, 1], hist[head, 2]
-    old = (head - count + 1) % n
+    old = ring_wrap(head - count + 1, n)
     if t_s <= hist[old, 3]:
         return hist[old, 0], hist[old, 1], hist[old, 2]
     # ages (samples back from the newest) lo < hi with t(lo) > t_s >= t(hi)
     lo = 0
     hi = count - 1
+    guess = (hist[head, 3] - t_s) / (hist[head, 3] - hist[old, 3]) * (count - 1)
+    if 0.0 <= guess < count:  # (False for NaN)
+        g = int(guess)
+        for age in range(g - 1, g + 2):
+            if lo < age < hi:
+                if hist[ring_wrap(head - age, n), 3] > t_s:
+                    lo = age
+                else:
+                    hi = age
     while hi - lo > 1:
         mid = (lo + hi) // 2
-        if hist[(head - mid) % n, 3] > t_s:
+        if hist[ring_wrap(head - mid, n), 3] > t_s:
             lo = mid
         else:
             hi = mid
-    a = (head - lo) % n
-    b = (head - hi) % n
+    a = ring_wrap(head - lo, n)
+    b = ring_wrap(head - hi, n)
     ta = hist[a, 3]
     tb = hist[b, 3]
     if not (ta > tb):

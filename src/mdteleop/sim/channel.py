@@ -4,9 +4,9 @@ Delay, jitter (Gaussian, with or without reordering), loss (independent Bernoull
 bursty Gilbert-Elliott), duplication; all draws from the channel's own seeded
 ``numpy.random.Generator``, so the same seed gives the same run.
 
-Implementation: a timing wheel of ``W`` slots (one per tick, ``W`` larger than the
-longest delay in ticks) with up to ``B`` packets per slot; sending and delivering are
-O(1) per packet. A packet is delivered one tick after it is sent at the earliest: the
+Implementation: a timing wheel of ``W`` slots (one per tick, ``W`` a power of two larger
+than the longest delay in ticks, so a tick's slot is ``tick & (W - 1)``) with up to ``B``
+packets per slot; sending and delivering are O(1) per packet. A packet is delivered one tick after it is sent at the earliest: the
 runner delivers a tick's packets before that tick's sends, so a delay below one tick
 (``delay_s = 0``, or a large negative jitter draw) is one tick.
 
@@ -61,7 +61,8 @@ def wheel_size(params: np.ndarray) -> int:
 
 
 class ChannelBuffers:
-    """The arrays of one channel: params, state, wheel (W, B, MSG_LEN), counts (W,)."""
+    """The arrays of one channel: params, state, wheel (W, B, MSG_LEN), counts (W,);
+    ``W`` from :func:`wheel_size`, a power of two."""
 
     def __init__(self, params: np.ndarray, slot_capacity: int = 8):
         self.p = params
@@ -96,9 +97,9 @@ def _enqueue(st, wheel, count, at_tick: int, last_tick: int, src: np.ndarray, i:
     ``last_tick`` with room; returns the tick used (``overflow`` counted if none)."""
     # rows are addressed as (array, index), never as views: a view costs a reference
     # count increment and decrement per packet in compiled code
-    w = wheel.shape[0]
+    mask = wheel.shape[0] - 1  # ticks are >= 0 and the wheel a power of two: tick % W
     for k in range(last_tick - at_tick + 1):  # a full slot spills into the next one (later: FIFO holds)
-        slot = (at_tick + k) % w
+        slot = (at_tick + k) & mask
         c = count[slot]
         if c < wheel.shape[1]:
             for j in range(wheel.shape[2]):
@@ -155,8 +156,7 @@ def channel_send(p, st, wheel, count, rng, tick: int, src: np.ndarray, i: int) -
 @njit(cache=True, error_model="numpy", inline="always")
 def channel_deliver(st, wheel, count, tick: int, inbox: np.ndarray, n_in: int) -> int:
     """Move the packets due at ``tick`` to ``inbox`` from row ``n_in``; returns the new count."""
-    w = wheel.shape[0]
-    slot = tick % w
+    slot = tick & (wheel.shape[0] - 1)  # tick % W (see _enqueue)
     c = count[slot]
     for i in range(c):
         if n_in >= inbox.shape[0]:

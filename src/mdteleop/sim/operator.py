@@ -24,6 +24,7 @@ import numpy as np
 from numba import njit
 
 from mdteleop.core.records import make_record
+from mdteleop.core.ring import ring_next, ring_wrap
 from mdteleop.sim.world import device_integrate
 
 PH_IDLE = 0
@@ -166,12 +167,12 @@ def operator_step(
 
     # sensorimotor delay of the force the operator regulates on
     nb = perc_buf.shape[0]
-    s.perc_head = (s.perc_head + 1) % nb
+    s.perc_head = ring_next(s.perc_head, nb)
     perc_buf[s.perc_head] = f_rendered_n
     lag = int(q.perception_delay_s / dt + 0.5)
     if lag > nb - 1:
         lag = nb - 1
-    f_delayed = perc_buf[(s.perc_head - lag) % nb]
+    f_delayed = perc_buf[ring_wrap(s.perc_head - lag, nb)]
     s.f_perc_n = f_delayed * (1.0 + s.bias)
 
     ph = s.phase

@@ -26,6 +26,7 @@ from mdteleop.core.filters import lowpass_alpha
 from mdteleop.core.geometry import plane_coords, ray_plane
 from mdteleop.core.model import cell_index
 from mdteleop.core.records import make_record
+from mdteleop.core.ring import ring_next, ring_wrap
 
 CONTACT_KELVIN_VOIGT = 0
 CONTACT_HUNT_CROSSLEY = 1
@@ -190,7 +191,7 @@ def camera_step(s, q, queue: np.ndarray, tick: int, frame_out: np.ndarray) -> bo
     if q.cam_period_ticks > 0.0 and tick >= s.cam_next:
         s.cam_next += q.cam_period_ticks
         if s.cam_count < queue.shape[0]:
-            s.cam_head = (s.cam_head + 1) % queue.shape[0]
+            s.cam_head = ring_next(s.cam_head, queue.shape[0])
             r = queue[s.cam_head]
             for j in range(M.MSG_LEN):
                 r[j] = 0.0
@@ -208,7 +209,7 @@ def camera_step(s, q, queue: np.ndarray, tick: int, frame_out: np.ndarray) -> bo
             s.cam_count += 1
     if s.cam_count == 0:
         return False
-    tail = (s.cam_head - s.cam_count + 1) % queue.shape[0]
+    tail = ring_wrap(s.cam_head - s.cam_count + 1, queue.shape[0])
     if queue[tail, CAM_READY] > tick:
         return False
     for j in range(M.MSG_LEN):

@@ -39,6 +39,7 @@ from mdteleop.core.filters import lowpass_alpha
 from mdteleop.core.geometry import fit_plane, plane_coords
 from mdteleop.core.model import cell_index
 from mdteleop.core.records import make_record
+from mdteleop.core.ring import ring_next
 from mdteleop.core.slave import slave_force
 from mdteleop.stations import fill_inbox
 
@@ -220,7 +221,7 @@ def top_step(
     for i in range(sensor_geom.shape[0]):
         r = ranges[i]
         if pose_ok and math.isfinite(r) and r > 0.0:  # a bad reading never enters the fit
-            s.fit_head = (s.fit_head + 1) % n_fit
+            s.fit_head = ring_next(s.fit_head, n_fit)
             fitbuf[s.fit_head, 0] = xsx + sensor_geom[i, 0] + r * sensor_geom[i, 3]
             fitbuf[s.fit_head, 1] = xsy + sensor_geom[i, 1] + r * sensor_geom[i, 4]
             fitbuf[s.fit_head, 2] = xsz + sensor_geom[i, 2] + r * sensor_geom[i, 5]

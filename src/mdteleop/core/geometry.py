@@ -54,6 +54,15 @@ def plane_coords(
 ) -> tuple[float, float]:
     """Plane coordinates (u1, u2) [m] of point p on plane (n, d)."""
     e1x, e1y, e1z, e2x, e2y, e2z = plane_basis(nx, ny, nz)
+    return plane_coords_in(px, py, pz, nx, ny, nz, d, e1x, e1y, e1z, e2x, e2y, e2z)
+
+
+@njit(cache=True, error_model="numpy")
+def plane_coords_in(
+    px: float, py: float, pz: float, nx: float, ny: float, nz: float, d: float,
+    e1x: float, e1y: float, e1z: float, e2x: float, e2y: float, e2z: float,
+) -> tuple[float, float]:
+    """``plane_coords`` with the basis ``plane_basis(n)`` given (a fixed plane's, computed once)."""
     ox, oy, oz = d * nx, d * ny, d * nz
     rx, ry, rz = px - ox, py - oy, pz - oz
     return rx * e1x + ry * e1y + rz * e1z, rx * e2x + ry * e2y + rz * e2z

@@ -24,10 +24,11 @@ def make_record(dtype: np.dtype, values: Mapping[str, float] | None = None, **kw
     rec = np.zeros(1, dtype=dtype)
     merged = dict(values or {})
     merged.update(kw)
-    for name, v in merged.items():
-        if name not in dtype.names:
+    for name in merged:
+        if name not in dtype.fields:
             raise KeyError(f"unknown field {name!r} for record with fields {', '.join(dtype.names)}")
-        rec[0][name] = v
+    if merged:  # one assignment of all fields (in field order), each cast as its own assignment would
+        rec[0] = tuple(merged.get(name, 0) for name in dtype.names)
     return rec
 
 

@@ -91,6 +91,14 @@ def channel_params(delay_s: float, dt_s: float, jitter_s: float = 0.0, reorder: 
     return p
 
 
+def channel_draws(params: np.ndarray) -> bool:
+    """Whether a channel with ``params`` ever draws from its generator in
+    :func:`channel_send` (jitter, loss, bursts or duplication); a channel that does not
+    may be given any generator, e.g. one shared stand-in."""
+    q = params[0]
+    return bool(q["jitter_ticks"] > 0.0 or q["loss"] > 0.0 or q["burst"] != 0 or q["duplicate"] > 0.0)
+
+
 @njit(cache=True, error_model="numpy", inline="always")
 def _enqueue(st, wheel, count, at_tick: int, last_tick: int, src: np.ndarray, i: int) -> int:
     """Put row ``src[i]`` in the slot of ``at_tick``, or of the first later tick up to

@@ -57,6 +57,7 @@ OPERATOR_PARAMS = np.dtype([
     ("idle_s", "f8"),
     ("weber_stiffness", "f8"),
     ("nx", "f8"), ("ny", "f8"), ("nz", "f8"), ("d_m", "f8"),  # the surface as the operator sees it
+    ("perception_lag_ticks", "i8"),  # int(perception_delay_s / dt_s + 0.5), derived once
 ])
 
 OPERATOR_STATE = np.dtype([
@@ -169,7 +170,7 @@ def operator_step(
     nb = perc_buf.shape[0]
     s.perc_head = ring_next(s.perc_head, nb)
     perc_buf[s.perc_head] = f_rendered_n
-    lag = int(q.perception_delay_s / dt + 0.5)
+    lag = q.perception_lag_ticks
     if lag > nb - 1:
         lag = nb - 1
     f_delayed = perc_buf[ring_wrap(s.perc_head - lag, nb)]

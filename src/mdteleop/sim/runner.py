@@ -253,23 +253,24 @@ def build_params(sc: Scenario) -> dict[str, np.ndarray]:
     wc = sc.world
     o = sc.operator
     targets, start = task_geometry(sc)
-    w_p = make_record(W.WORLD_PARAMS, dt_s=dt, env_nx=n[0], env_ny=n[1], env_nz=n[2], env_d_m=d,
-                      env_u0_m=u0, env_v0_m=v0, env_cell_u_m=cu, env_cell_v_m=cv, env_nu=nu, env_nv=nv,
-                      env_b_n_s_per_m=wc.damping_n_s_per_m,
-                      contact_model=W.CONTACT_HUNT_CROSSLEY if wc.contact_model == "hunt-crossley" else 0,
-                      hc_lambda_n_s_per_m2=wc.hc_lambda_n_s_per_m2,
-                      slave_mass_kg=wc.slave_mass_kg, slave_b_n_s_per_m=wc.slave_b_n_s_per_m,
-                      fs_noise_n=wc.force_noise_n, fs_bias_x_n=wc.force_bias_n[0], fs_bias_y_n=wc.force_bias_n[1],
-                      fs_bias_z_n=wc.force_bias_n[2], fs_cutoff_hz=wc.force_cutoff_hz,
-                      ds_noise_m=wc.distance_noise_m, ds_noise_rel=wc.distance_noise_rel,
-                      ds_min_m=wc.distance_min_m, ds_max_m=wc.distance_max_m,
-                      ds_period_ticks=max(1, int(round(sc.rate_hz / wc.distance_rate_hz))),
-                      cam_period_ticks=sc.rate_hz / wc.fps,
-                      cam_latency_ticks=int(round(wc.camera_latency_s / dt)),
-                      dev_mass_kg=wc.device_mass_kg, dev_b_n_s_per_m=wc.device_b_n_s_per_m,
-                      dev_f_max_n=wc.device_f_max_n, dev_resolution_m=wc.device_resolution_m,
-                      dev_workspace_m=wc.device_workspace_m, dev_vel_cutoff_hz=wc.device_vel_cutoff_hz,
-                      dev_x0=start[0], dev_y0=start[1], dev_z0=start[2])
+    w_v = dict(dt_s=dt, env_nx=n[0], env_ny=n[1], env_nz=n[2], env_d_m=d,
+               env_u0_m=u0, env_v0_m=v0, env_cell_u_m=cu, env_cell_v_m=cv, env_nu=nu, env_nv=nv,
+               env_b_n_s_per_m=wc.damping_n_s_per_m,
+               contact_model=W.CONTACT_HUNT_CROSSLEY if wc.contact_model == "hunt-crossley" else 0,
+               hc_lambda_n_s_per_m2=wc.hc_lambda_n_s_per_m2,
+               slave_mass_kg=wc.slave_mass_kg, slave_b_n_s_per_m=wc.slave_b_n_s_per_m,
+               fs_noise_n=wc.force_noise_n, fs_bias_x_n=wc.force_bias_n[0], fs_bias_y_n=wc.force_bias_n[1],
+               fs_bias_z_n=wc.force_bias_n[2], fs_cutoff_hz=wc.force_cutoff_hz,
+               ds_noise_m=wc.distance_noise_m, ds_noise_rel=wc.distance_noise_rel,
+               ds_min_m=wc.distance_min_m, ds_max_m=wc.distance_max_m,
+               ds_period_ticks=max(1, int(round(sc.rate_hz / wc.distance_rate_hz))),
+               cam_period_ticks=sc.rate_hz / wc.fps,
+               cam_latency_ticks=int(round(wc.camera_latency_s / dt)),
+               dev_mass_kg=wc.device_mass_kg, dev_b_n_s_per_m=wc.device_b_n_s_per_m,
+               dev_f_max_n=wc.device_f_max_n, dev_resolution_m=wc.device_resolution_m,
+               dev_workspace_m=wc.device_workspace_m, dev_vel_cutoff_hz=wc.device_vel_cutoff_hz,
+               dev_x0=start[0], dev_y0=start[1], dev_z0=start[2])
+    w_p = make_record(W.WORLD_PARAMS, w_v, **W.derived_world_params(w_v))
     liver = o.task == "liver"
     o_p = make_record(O.OPERATOR_PARAMS, dt_s=dt, hand_k_n_per_m=o.hand_k_n_per_m, hand_b_n_s_per_m=o.hand_b_n_s_per_m,
                       v_approach_m_per_s=o.velocity_m_per_s, rt_haptic_s=o.rt_haptic_s, rt_visual_s=o.rt_visual_s,
@@ -281,7 +282,8 @@ def build_params(sc: Scenario) -> dict[str, np.ndarray]:
                       slow_gap_m=o.slow_gap_m, slow_factor=o.slow_factor,
                       move_and_wait=int(o.move_and_wait if o.move_and_wait is not None else liver),
                       wait_tol_m=o.wait_tol_m, hover_height_m=o.hover_height_m, v_move_m_per_s=o.v_move_m_per_s,
-                      idle_s=o.idle_s, weber_stiffness=o.weber_stiffness, nx=n[0], ny=n[1], nz=n[2], d_m=d)
+                      idle_s=o.idle_s, weber_stiffness=o.weber_stiffness, nx=n[0], ny=n[1], nz=n[2], d_m=d,
+                      perception_lag_ticks=int(o.perception_delay_s / dt + 0.5))
     ch = []
     net = sc.network
     for delay in (net.forward_s, net.backward_s, net.backward_s, net.backward_s):
@@ -332,14 +334,21 @@ def top_cells(sc: Scenario) -> np.ndarray:
     return TOPS.new_cells(len(sc.world.areas), reported)
 
 
+_NO_DRAWS = np.random.default_rng(0)  # the generator of channels that never draw (never drawn from)
+
+
 def run_trial(sc: Scenario, record: bool = True) -> TrialResult:
     """Run one trial; returns the metrics (SPEC §6) and, with ``record``, the time series."""
     pr = build_params(sc)
     dt = sc.dt_s
     n_ticks = int(round(sc.max_duration_s / dt))
     n_areas = len(sc.world.areas)
-    ss = np.random.SeedSequence(sc.seed)
-    rngs = [np.random.default_rng(s) for s in ss.spawn(6)]
+    # the six generators of the trial (channels 0-3, world sensors, operator); a channel that
+    # draws nothing (no jitter, loss or duplication) gets a shared stand-in instead of its own
+    seeds = np.random.SeedSequence(sc.seed).spawn(6)
+    rngs = [np.random.default_rng(seeds[i]) if C.channel_draws(p) else _NO_DRAWS
+            for i, p in enumerate(pr["channels"])]
+    rngs += [np.random.default_rng(seeds[4]), np.random.default_rng(seeds[5])]
 
     # OP
     k_init = np.asarray(sc.op.k_init_n_per_m, dtype=np.float64)

@@ -23,7 +23,7 @@ from numba import njit
 
 from mdteleop.core import messages as M
 from mdteleop.core.filters import lowpass_alpha
-from mdteleop.core.geometry import plane_coords, ray_plane
+from mdteleop.core.geometry import plane_basis, plane_coords_in, ray_plane
 from mdteleop.core.model import cell_index
 from mdteleop.core.records import make_record
 from mdteleop.core.ring import ring_next, ring_wrap
@@ -46,7 +46,24 @@ WORLD_PARAMS = np.dtype([
     ("dev_mass_kg", "f8"), ("dev_b_n_s_per_m", "f8"), ("dev_f_max_n", "f8"),
     ("dev_resolution_m", "f8"), ("dev_workspace_m", "f8"), ("dev_vel_cutoff_hz", "f8"),
     ("dev_x0", "f8"), ("dev_y0", "f8"), ("dev_z0", "f8"),
+    # derived from the fields above once, not every tick (``derived_world_params``)
+    ("env_e1x", "f8"), ("env_e1y", "f8"), ("env_e1z", "f8"),  # plane_basis of the object's normal
+    ("env_e2x", "f8"), ("env_e2y", "f8"), ("env_e2z", "f8"),
+    ("slave_inv_mass", "f8"), ("dev_inv_mass", "f8"),  # 1 / mass [1/kg]
+    ("fs_alpha", "f8"), ("dev_vel_alpha", "f8"),  # lowpass_alpha of the force sensor, device velocity
 ])
+
+
+def derived_world_params(values: dict) -> dict:
+    """The derived fields of ``WORLD_PARAMS`` from the others (SI): the object plane's basis,
+    inverse masses and the low-pass factors; the compiled code uses them as it computed
+    them every tick before, so the values are the same bit for bit."""
+    e = plane_basis(values["env_nx"], values["env_ny"], values["env_nz"])
+    dt = values["dt_s"]
+    return {"env_e1x": e[0], "env_e1y": e[1], "env_e1z": e[2], "env_e2x": e[3], "env_e2y": e[4], "env_e2z": e[5],
+            "slave_inv_mass": 1.0 / values["slave_mass_kg"], "dev_inv_mass": 1.0 / values["dev_mass_kg"],
+            "fs_alpha": lowpass_alpha(values["fs_cutoff_hz"], dt),
+            "dev_vel_alpha": lowpass_alpha(values["dev_vel_cutoff_hz"], dt)}
 
 WORLD_STATE = np.dtype([
     ("xs_x", "f8"), ("xs_y", "f8"), ("xs_z", "f8"), ("vs_x", "f8"), ("vs_y", "f8"), ("vs_z", "f8"),
@@ -99,7 +116,7 @@ def env_contact(q, env_k: np.ndarray, x: float, y: float, z: float, vx: float, v
     """Contact force of the environment on a point (Fx, Fy, Fz, penetration, k, cell)."""
     nx, ny, nz, d = q.env_nx, q.env_ny, q.env_nz, q.env_d_m
     pen = d - (nx * x + ny * y + nz * z)
-    u1, u2 = plane_coords(x, y, z, nx, ny, nz, d)
+    u1, u2 = plane_coords_in(x, y, z, nx, ny, nz, d, q.env_e1x, q.env_e1y, q.env_e1z, q.env_e2x, q.env_e2y, q.env_e2z)
     c = cell_index(u1, u2, q.env_u0_m, q.env_v0_m, q.env_cell_u_m, q.env_cell_v_m, q.env_nu, q.env_nv)
     k = env_k[c]
     if not (pen > 0.0):
@@ -120,7 +137,7 @@ def slave_integrate(s, q, env_k: np.ndarray, fax: float, fay: float, faz: float)
     fex, fey, fez, pen, k, c = env_contact(q, env_k, s.xs_x, s.xs_y, s.xs_z, s.vs_x, s.vs_y, s.vs_z)
     s.fe_x, s.fe_y, s.fe_z, s.pen_m, s.env_k, s.env_cell = fex, fey, fez, pen, k, c
     dt = q.dt_s
-    im = 1.0 / q.slave_mass_kg
+    im = q.slave_inv_mass
     b = q.slave_b_n_s_per_m
     s.vs_x += dt * im * (fax + fex - b * s.vs_x)
     s.vs_y += dt * im * (fay + fey - b * s.vs_y)
@@ -142,7 +159,7 @@ def force_sensor_of(s, q, rng, fx: float, fy: float, fz: float) -> tuple[float, 
     noise added, then a first-order low-pass (state ``s.fs_*``). The built-in world loads
     it with the contact force; the MuJoCo world with the wrist sensor's load-compensated
     reading."""
-    a = lowpass_alpha(q.fs_cutoff_hz, q.dt_s)
+    a = q.fs_alpha
     nz_ = q.fs_noise_n
     rx = fx + q.fs_bias_x_n + (nz_ * rng.normal() if nz_ > 0.0 else 0.0)
     ry = fy + q.fs_bias_y_n + (nz_ * rng.normal() if nz_ > 0.0 else 0.0)
@@ -246,7 +263,7 @@ def device_integrate(s, q, fmx: float, fmy: float, fmz: float, fhx: float, fhy: 
         sc = q.dev_f_max_n / m
         fmx, fmy, fmz = fmx * sc, fmy * sc, fmz * sc
     dt = q.dt_s
-    im = 1.0 / q.dev_mass_kg
+    im = q.dev_inv_mass
     b = q.dev_b_n_s_per_m
     s.vd_x += dt * im * (fmx + fhx - b * s.vd_x)
     s.vd_y += dt * im * (fmy + fhy - b * s.vd_y)
@@ -273,7 +290,7 @@ def device_integrate(s, q, fmx: float, fmy: float, fmz: float, fhx: float, fhy: 
         s.xm_z = math.floor(s.xd_z / res + 0.5) * res
     else:
         s.xm_x, s.xm_y, s.xm_z = s.xd_x, s.xd_y, s.xd_z
-    a = lowpass_alpha(q.dev_vel_cutoff_hz, dt)
+    a = q.dev_vel_alpha
     s.vm_x += a * ((s.xm_x - px) / dt - s.vm_x)
     s.vm_y += a * ((s.xm_y - py) / dt - s.vm_y)
     s.vm_z += a * ((s.xm_z - pz) / dt - s.vm_z)

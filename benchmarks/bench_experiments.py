@@ -78,9 +78,9 @@ def profile(n: int = 200) -> None:
                 timings.setdefault(name, []).append(time.perf_counter() - t0)
         return wrapper
 
-    originals = (R._loop, SM.compute_metrics, T.scenario_for, T.flatten_metrics, R.run_trial)
+    originals = (R._loop, SM.metrics_from_summary, T.scenario_for, T.flatten_metrics, R.run_trial)
     R._loop = timed("compiled loop", R._loop)
-    SM.compute_metrics = timed("metrics (compute_metrics)", SM.compute_metrics)
+    SM.metrics_from_summary = timed("metrics", SM.metrics_from_summary)
     T.scenario_for = timed("scenario (pydantic) + subject", T.scenario_for)
     T.flatten_metrics = timed("flatten", T.flatten_metrics)
     R.run_trial = timed("run_trial total", R.run_trial)
@@ -97,13 +97,13 @@ def profile(n: int = 200) -> None:
                   f"{wall / len(conditions) * 1e3:.2f} ms/trial, {sim / len(conditions):.2f} s "
                   f"simulated/trial, real-time factor {sim / wall:.0f}x")
             med = {k: statistics.median(v) * 1e3 for k, v in timings.items()}
-            setup = med["run_trial total"] - med["compiled loop"] - med["metrics (compute_metrics)"]
+            setup = med["run_trial total"] - med["compiled loop"] - med["metrics"]
             for name in ("scenario (pydantic) + subject", "compiled loop",
-                         "metrics (compute_metrics)", "flatten"):
+                         "metrics", "flatten"):
                 print(f"    {name:32s} {med[name]:7.3f} ms (median)")
             print(f"    {'run_trial set-up (records, RNGs)':32s} {setup:7.3f} ms (median)")
     finally:
-        R._loop, SM.compute_metrics, T.scenario_for, T.flatten_metrics, R.run_trial = originals
+        R._loop, SM.metrics_from_summary, T.scenario_for, T.flatten_metrics, R.run_trial = originals
 
 
 def main() -> None:

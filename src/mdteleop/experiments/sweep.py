@@ -55,6 +55,7 @@ import json
 import math
 import os
 import pickle
+import queue
 import time
 import traceback
 import uuid
@@ -548,16 +549,25 @@ def _run_executor(trial_fn, batches, writer: _Writer, executor) -> None:
             f"trial_fn {trial_fn!r} must be a picklable top-level function: {exc}"
         ) from exc
     by_id = writer.by_id
-    futures = {executor.submit(_run_batch, trial_fn, batch): batch for batch in batches}
+    # finished futures arrive on a queue (a done-callback each): one step per completion,
+    # where waiting on the set of pending futures costs a pass over all of them every time
+    finished: queue.SimpleQueue = queue.SimpleQueue()
+    futures = {}
+    for batch in batches:
+        future = executor.submit(_run_batch, trial_fn, batch)
+        futures[future] = batch
+        future.add_done_callback(finished.put)
     pending = set(futures)
     failure: TrialError | None = None
     try:
         while pending:
-            finished, pending = cf.wait(pending, timeout=writer.due_in(),
-                                        return_when=cf.FIRST_COMPLETED)
-            for future in finished:
-                if future.cancelled():
-                    continue
+            try:
+                future = finished.get(timeout=writer.due_in())
+            except queue.Empty:  # the collected trials are due to be written
+                future = None
+            if future is not None and future in pending:
+                pending.discard(future)  # cancelled ones too: they never complete
+            if future is not None and not future.cancelled():
                 try:
                     outcomes = future.result()
                 except Exception as exc:  # the worker itself failed (crash, pickling, ...)

@@ -36,6 +36,7 @@ from mdteleop.config import Scenario
 from mdteleop.core import messages as M
 from mdteleop.core.displacement import new_history
 from mdteleop.core.estimation import new_rls
+from mdteleop.core.filters import lowpass_alpha
 from mdteleop.core.geometry import plane_basis
 from mdteleop.core.records import make_record
 from mdteleop.sim import channel as C
@@ -252,7 +253,8 @@ def build_params(sc: Scenario) -> dict[str, np.ndarray]:
                         max_cmd_age_s=t.max_cmd_age_s, clock_offset_s=0.0, clock_synced=1,
                         # the simulated channel never queues commands behind a stall: no lateness check
                         # (the runtime sets cmd_age_ref_s from its clock estimate), no workspace bound
-                        cmd_age_ref_s=-1.0, max_cmd_late_s=t.max_cmd_late_s, ws_half_m=0.0)
+                        cmd_age_ref_s=-1.0, max_cmd_late_s=t.max_cmd_late_s, ws_half_m=0.0,
+                        fs_alpha=lowpass_alpha(sc.world.force_cutoff_hz, dt))
     wc = sc.world
     o = sc.operator
     targets, start = task_geometry(sc)

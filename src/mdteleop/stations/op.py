@@ -31,7 +31,7 @@ from mdteleop.core.displacement import (
     shift_formula,
     tangential_offset,
 )
-from mdteleop.core.geometry import plane_coords
+from mdteleop.core.geometry import plane_basis, plane_coords_in
 from mdteleop.core.model import MAP_COLS, MAP_K, MAP_MEASURED, MAP_REL_STD, MAP_T_UPDATE, cell_index
 from mdteleop.core.records import make_record
 from mdteleop.core.rendering import render_plane, saturate3
@@ -82,6 +82,8 @@ OP_STATE = np.dtype([
     ("arm_request", "i8"),
     ("hist_head", "i8"), ("hist_count", "i8"),
     ("rx_telemetry", "i8"), ("rx_model", "i8"), ("rx_video", "i8"), ("rx_stale", "i8"),
+    # plane_basis of the model plane (n), computed when a plane update is applied
+    ("e1x", "f8"), ("e1y", "f8"), ("e1z", "f8"), ("e2x", "f8"), ("e2y", "f8"), ("e2z", "f8"),
 ])
 
 OP_OUTBOX = 4
@@ -153,6 +155,7 @@ def op_receive(s, q, kmap, inbox: np.ndarray, n_in: int, t_s: float) -> tuple[in
                 continue
             s.plane_seq = seq
             s.nx, s.ny, s.nz, s.d_m = nx, ny, nz, d
+            s.e1x, s.e1y, s.e1z, s.e2x, s.e2y, s.e2z = plane_basis(nx, ny, nz)
             if s.plane_valid == 0:
                 s.plane_valid = 1
                 onx, ony, onz, od = nx, ny, nz, d  # first plane: nothing to jump from
@@ -216,7 +219,8 @@ def op_step(
     # --- rendering (Eq. 1) on the displaced plane with the map read at the shifted point
     fx, fy, fz, pen = 0.0, 0.0, 0.0, -1.0
     if s.plane_valid != 0:
-        u1, u2 = plane_coords(xmx - s.tx_m, xmy - s.ty_m, xmz - s.tz_m, nx, ny, nz, d)
+        u1, u2 = plane_coords_in(xmx - s.tx_m, xmy - s.ty_m, xmz - s.tz_m, nx, ny, nz, d,
+                                 s.e1x, s.e1y, s.e1z, s.e2x, s.e2y, s.e2z)
         c = cell_index(u1, u2, q.u0_m, q.v0_m, q.cell_u_m, q.cell_v_m, q.nu, q.nv)
         k = kmap[c, MAP_K]
         s.cell = c

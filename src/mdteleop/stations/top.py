@@ -35,8 +35,7 @@ from mdteleop.core.estimation import (
     rls_reset,
     rls_update,
 )
-from mdteleop.core.filters import lowpass_alpha
-from mdteleop.core.geometry import fit_plane, plane_coords
+from mdteleop.core.geometry import fit_plane, plane_basis, plane_coords_in
 from mdteleop.core.model import cell_index
 from mdteleop.core.records import make_record
 from mdteleop.core.ring import ring_next
@@ -83,6 +82,7 @@ TOP_PARAMS = np.dtype([
     ("cmd_age_ref_s", "f8"),  # age of a command on the fastest path [s] (< 0: unknown, lateness check off)
     ("max_cmd_late_s", "f8"),  # a command older than cmd_age_ref_s + this is late (rejected) [s]
     ("ws_half_m", "f8"),  # the reference stays inside |x_i| <= ws_half_m (0: no workspace bound) [m]
+    ("fs_alpha", "f8"),  # lowpass_alpha(fs_cutoff_hz, dt_s), derived once (runner.build_params)
 ])
 
 TOP_STATE = np.dtype([
@@ -107,6 +107,8 @@ TOP_STATE = np.dtype([
     ("rx_late", "i8"),  # commands later than max_cmd_late_s behind the fastest path
     ("gap_s", "f8"),  # time since the previous tick [s] (one period unless the loop stalled)
     ("n_stalls", "i8"),  # gaps longer than watchdog_s while running or holding
+    # plane_basis of the plane in use (the estimate, or n = z before the first one)
+    ("e1x", "f8"), ("e1y", "f8"), ("e1z", "f8"), ("e2x", "f8"), ("e2y", "f8"), ("e2z", "f8"),
 ])
 
 TOP_MAX_OUT_EXTRA = 4  # telemetry, plane, video, spare
@@ -264,6 +266,7 @@ def top_step(
         nx, ny, nz, d, rms = fit_plane(fitbuf, s.fit_count, xsx, xsy, xsz)
         if rms >= 0.0:
             s.nx, s.ny, s.nz, s.d_m, s.rms_m = nx, ny, nz, d, rms
+            s.e1x, s.e1y, s.e1z, s.e2x, s.e2y, s.e2z = plane_basis(nx, ny, nz)
             first = s.plane_valid == 0
             s.plane_valid = 1
             dot = nx * s.sent_nx + ny * s.sent_ny + nz * s.sent_nz
@@ -290,11 +293,12 @@ def top_step(
     # plane may lie below the true surface (pen < 0 in contact), and clipping at it would
     # break the offset term c = k e that absorbs the plane error (k biased at low forces)
     touching = fn > q.contact_force_n and s.plane_valid != 0
-    a = lowpass_alpha(q.fs_cutoff_hz, q.dt_s)
+    a = q.fs_alpha
     s.pen_f_m += a * ((pen if touching else 0.0) - s.pen_f_m)
     s.rate_f_m_per_s += a * ((pen_rate if touching else 0.0) - s.rate_f_m_per_s)
     s.one_f += a * ((1.0 if touching else 0.0) - s.one_f)
-    u1, u2 = plane_coords(xsx, xsy, xsz, nx, ny, nz, d)
+    e1x, e1y, e1z, e2x, e2y, e2z = s.e1x, s.e1y, s.e1z, s.e2x, s.e2y, s.e2z
+    u1, u2 = plane_coords_in(xsx, xsy, xsz, nx, ny, nz, d, e1x, e1y, e1z, e2x, e2y, e2z)
     c = cell_index(u1, u2, q.u0_m, q.v0_m, q.cell_u_m, q.cell_v_m, q.nu, q.nv)
     if touching and (s.in_contact == 0 or c != s.contact_cell):
         # a new contact (or sliding into another cell): start a new measurement
@@ -315,7 +319,7 @@ def top_step(
         if pen > -q.contact_margin_m:
             _report_stiffness(cells, c, q.repeat_count, t_s)
         if s.have_cmd != 0 and d - (nx * s.xr_x + ny * s.xr_y + nz * s.xr_z) > -q.contact_margin_m:
-            r1, r2 = plane_coords(s.xr_x, s.xr_y, s.xr_z, nx, ny, nz, d)
+            r1, r2 = plane_coords_in(s.xr_x, s.xr_y, s.xr_z, nx, ny, nz, d, e1x, e1y, e1z, e2x, e2y, e2z)
             _report_stiffness(cells, cell_index(r1, r2, q.u0_m, q.v0_m, q.cell_u_m, q.cell_v_m, q.nu, q.nv),
                               q.repeat_count, t_s)
     if s.in_contact != 0:
@@ -480,6 +484,8 @@ def new_top_state() -> np.ndarray:
     st[0]["t_refresh_s"] = 0.0
     st[0]["armed"] = 1
     st[0]["t_cmd_recv_s"] = -np.inf
+    e = plane_basis(0.0, 0.0, 1.0)  # the stand-in plane's (see top_step) until the first estimate
+    st[0]["e1x"], st[0]["e1y"], st[0]["e1z"], st[0]["e2x"], st[0]["e2y"], st[0]["e2z"] = e
     return st
 
 

@@ -143,23 +143,26 @@ def preference_proxy(
     if missing:
         raise ValueError(f"Experiment-B rounds lack column(s) {missing}")
     costs = trial_costs(df_b, model)
+    # one row per session (delay, subject, pass) with its MMT and MDT round's cost; a session
+    # counts only with exactly one round of each and both costs finite
+    keys = ["delay_s", "subject", "repetition"]
+    rounds = costs[costs["method"].isin(("mmt", method))]
+    per = rounds.groupby([*keys, "method"], sort=True)["cost"].agg(["size", "first"]).unstack("method")
+    sessions = pd.DataFrame(index=per.index)
+    for m, name in (("mmt", "a"), (method, "b")):
+        present = ("size", m) in per.columns
+        sessions[f"n_{name}"] = per[("size", m)] if present else 0
+        sessions[name] = per[("first", m)] if present else math.nan
+    sessions = sessions[(sessions["n_a"] == 1) & (sessions["n_b"] == 1)
+                        & np.isfinite(sessions["a"]) & np.isfinite(sessions["b"])]
+    tied = (sessions["a"] - sessions["b"]).abs() < 1e-9
+    sessions = sessions.assign(tie=tied, mdt=~tied & (sessions["b"] < sessions["a"]),
+                               mmt=~tied & ~(sessions["b"] < sessions["a"]))
+    tally = sessions.groupby(level="delay_s", sort=True)[["mdt", "mmt", "tie"]].sum()
     rows = []
-    for delay, group in costs.groupby("delay_s", sort=True):
-        wins_mdt = wins_mmt = ties = 0
-        for _, session in group.groupby(["subject", "repetition"], sort=True):
-            mmt = session.loc[session["method"] == "mmt", "cost"]
-            mdt = session.loc[session["method"] == method, "cost"]
-            if len(mmt) != 1 or len(mdt) != 1:
-                continue
-            a, b = float(mmt.iloc[0]), float(mdt.iloc[0])
-            if not (math.isfinite(a) and math.isfinite(b)):
-                continue
-            if abs(a - b) < 1e-9:
-                ties += 1
-            elif b < a:
-                wins_mdt += 1
-            else:
-                wins_mmt += 1
+    for delay in sorted(costs["delay_s"].unique()):
+        wins_mdt, wins_mmt, ties = (int(tally.at[delay, c]) if delay in tally.index else 0
+                                    for c in ("mdt", "mmt", "tie"))
         n = wins_mdt + wins_mmt + ties
         untied = wins_mdt + wins_mmt
         p = float(sps.binomtest(wins_mdt, untied, 0.5).pvalue) if untied else math.nan

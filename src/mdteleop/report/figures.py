@@ -89,6 +89,8 @@ def _save(fig: Figure, out_dir, stem: str) -> list[Path]:
     FigureCanvasAgg(fig)
     png, svg = out / f"{stem}.png", out / f"{stem}.svg"
     fig.savefig(png, dpi=150)
+    # the SVG keeps the layout the PNG's draw computed: the constrained layout is solved once
+    fig.set_layout_engine("none")
     with rc_context({"svg.fonttype": "none", "svg.hashsalt": stem}):
         fig.savefig(svg, metadata={"Date": None})
     return [png, svg]

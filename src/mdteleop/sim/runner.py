@@ -2,8 +2,11 @@
 
 ``run_trial(scenario)`` builds every record and array from a validated ``Scenario``,
 runs the whole trial in one compiled loop over integer ticks, and returns a
-``TrialResult`` with the recorded time series and the metrics of SPEC §6. The loop calls
-the very same ``op_step``/``top_step`` the real-time runtime uses.
+``TrialResult`` with the metrics of SPEC §6 and, with ``record=True``, the recorded time
+series. The loop calls the very same ``op_step``/``top_step`` the real-time runtime uses.
+The metrics' reductions over the ticks are streamed inside the loop
+(``metrics.summary_tick``); the time series is recorded only when asked for (an empty
+``rec`` records nothing), through the same loop.
 
 Order within tick k (time t = k dt):
   1. channels deliver what is due at k (backward -> OP inbox, forward -> TOP inbox);
@@ -33,9 +36,11 @@ from mdteleop.config import Scenario
 from mdteleop.core import messages as M
 from mdteleop.core.displacement import new_history
 from mdteleop.core.estimation import new_rls
+from mdteleop.core.filters import lowpass_alpha
 from mdteleop.core.geometry import plane_basis
 from mdteleop.core.records import make_record
 from mdteleop.sim import channel as C
+from mdteleop.sim import metrics as SM
 from mdteleop.sim import operator as O
 from mdteleop.sim import world as W
 from mdteleop.stations import op as OPS
@@ -92,6 +97,37 @@ def _send(msg_type: int, src, i: int, ch_p0, ch_s0, ch_w0, ch_c0, ch_p1, ch_s1, 
         C.channel_send(ch_p3, ch_s3, ch_w3, ch_c3, r3, tick, src, i)
 
 
+@njit(cache=True, error_model="numpy", inline="always")
+def _record(rec, k: int, t: float, dt: float, ops, tps, ws, os_) -> None:
+    """Row k of the recording: the values of tick k (columns R_*)."""
+    rec[k, R_T] = t
+    rec[k, R_FM], rec[k, R_FM + 1], rec[k, R_FM + 2] = ops.fx, ops.fy, ops.fz
+    rec[k, R_FE], rec[k, R_FE + 1], rec[k, R_FE + 2] = ws.fe_x, ws.fe_y, ws.fe_z
+    rec[k, R_SIGMA] = ops.sigma_m
+    rec[k, R_D_RENDER] = ops.d_m - ops.sigma_m
+    rec[k, R_K] = ops.k_n_per_m
+    rec[k, R_PEN] = ops.pen_m
+    rec[k, R_JUMP] = ops.jump_n
+    rec[k, R_VCONTACT] = ops.video_contact
+    rec[k, R_VX], rec[k, R_VX + 1], rec[k, R_VX + 2] = ops.video_x, ops.video_y, ops.video_z
+    rec[k, R_DELAY] = ops.delay_est_s
+    rec[k, R_TOP_CONTACT] = tps.in_contact
+    rec[k, R_ENERGY] = ops.energy_j
+    rec[k, R_XH], rec[k, R_XH + 1], rec[k, R_XH + 2] = os_.xh_x, os_.xh_y, os_.xh_z
+    rec[k, R_PHASE] = os_.phase
+    rec[k, R_K_EST] = tps.k_est_n_per_m
+    rec[k, R_FN_MEAS] = tps.fn_meas_n
+    rec[k, R_V_CAPTURE] = ops.video_t_capture_s if ops.video_seq >= 0.0 else -1.0
+    rec[k, R_LINK] = ops.link_gain
+    rec[k, R_TOP_STATUS] = tps.status
+    rec[k, R_SLAVE_PEN] = ws.pen_m
+    rec[k, R_FM_NORM] = math.sqrt(ops.fx * ops.fx + ops.fy * ops.fy + ops.fz * ops.fz)
+    rec[k, R_FE_NORM] = math.sqrt(ws.fe_x * ws.fe_x + ws.fe_y * ws.fe_y + ws.fe_z * ws.fe_z)
+    if k > 0:
+        rec[k, R_FM_RATE] = math.sqrt((ops.fx - rec[k - 1, R_FM]) ** 2 + (ops.fy - rec[k - 1, R_FM + 1]) ** 2
+                                      + (ops.fz - rec[k - 1, R_FM + 2]) ** 2) / dt
+
+
 @njit(cache=True, error_model="numpy", _nrt=False)
 def _loop(
     n_ticks: int, dt: float, settle_ticks: int,
@@ -102,7 +138,7 @@ def _loop(
     ch_p0, ch_s0, ch_w0, ch_c0, ch_p1, ch_s1, ch_w1, ch_c1,
     ch_p2, ch_s2, ch_w2, ch_c2, ch_p3, ch_s3, ch_w3, ch_c3,
     rng_c0, rng_c1, rng_c2, rng_c3, rng_w, rng_o,
-    rec,
+    summ, rec,
 ) -> int:
     ws = w_st[0]
     wq = w_p[0]
@@ -110,6 +146,7 @@ def _loop(
     ops = op_st[0]
     tps = top_st[0]
     done_tick = -1
+    record = rec.shape[0] > 0
     k = 0
     while k < n_ticks:
         t = k * dt
@@ -121,8 +158,9 @@ def _loop(
         n_top = C.channel_deliver(ch_s0, ch_w0, ch_c0, k, top_in, 0)
         # the device reading and slave state of tick k, as the stations see them, are recorded
         # (the integrations below move them on to k + 1)
-        rec[k, R_XM], rec[k, R_XM + 1], rec[k, R_XM + 2] = ws.xm_x, ws.xm_y, ws.xm_z
-        rec[k, R_VM], rec[k, R_VM + 1], rec[k, R_VM + 2] = ws.vm_x, ws.vm_y, ws.vm_z
+        if record:
+            rec[k, R_XM], rec[k, R_XM + 1], rec[k, R_XM + 2] = ws.xm_x, ws.xm_y, ws.xm_z
+            rec[k, R_VM], rec[k, R_VM + 1], rec[k, R_VM + 2] = ws.vm_x, ws.vm_y, ws.vm_z
         # 2. OP
         n_out = OPS.op_step(op_st, op_p, kmap, hist, op_in, n_op, op_out,
                             ws.xm_x, ws.xm_y, ws.xm_z, ws.vm_x, ws.vm_y, ws.vm_z, t)
@@ -140,36 +178,14 @@ def _loop(
         for i in range(n_out):
             _send(int(top_out[i, M.F_TYPE]), top_out, i, ch_p0, ch_s0, ch_w0, ch_c0, ch_p1, ch_s1, ch_w1, ch_c1,
                   ch_p2, ch_s2, ch_w2, ch_c2, ch_p3, ch_s3, ch_w3, ch_c3, rng_c0, rng_c1, rng_c2, rng_c3, k)
-        rec[k, R_XS], rec[k, R_XS + 1], rec[k, R_XS + 2] = ws.xs_x, ws.xs_y, ws.xs_z
+        if record:
+            rec[k, R_XS], rec[k, R_XS + 1], rec[k, R_XS + 2] = ws.xs_x, ws.xs_y, ws.xs_z
         # 5. slave
         W.slave_integrate(ws, wq, env_k, tps.fx, tps.fy, tps.fz)
-        # record
-        rec[k, R_T] = t
-        rec[k, R_FM], rec[k, R_FM + 1], rec[k, R_FM + 2] = ops.fx, ops.fy, ops.fz
-        rec[k, R_FE], rec[k, R_FE + 1], rec[k, R_FE + 2] = ws.fe_x, ws.fe_y, ws.fe_z
-        rec[k, R_SIGMA] = ops.sigma_m
-        rec[k, R_D_RENDER] = ops.d_m - ops.sigma_m
-        rec[k, R_K] = ops.k_n_per_m
-        rec[k, R_PEN] = ops.pen_m
-        rec[k, R_JUMP] = ops.jump_n
-        rec[k, R_VCONTACT] = ops.video_contact
-        rec[k, R_VX], rec[k, R_VX + 1], rec[k, R_VX + 2] = ops.video_x, ops.video_y, ops.video_z
-        rec[k, R_DELAY] = ops.delay_est_s
-        rec[k, R_TOP_CONTACT] = tps.in_contact
-        rec[k, R_ENERGY] = ops.energy_j
-        rec[k, R_XH], rec[k, R_XH + 1], rec[k, R_XH + 2] = os_.xh_x, os_.xh_y, os_.xh_z
-        rec[k, R_PHASE] = os_.phase
-        rec[k, R_K_EST] = tps.k_est_n_per_m
-        rec[k, R_FN_MEAS] = tps.fn_meas_n
-        rec[k, R_V_CAPTURE] = ops.video_t_capture_s if ops.video_seq >= 0.0 else -1.0
-        rec[k, R_LINK] = ops.link_gain
-        rec[k, R_TOP_STATUS] = tps.status
-        rec[k, R_SLAVE_PEN] = ws.pen_m
-        rec[k, R_FM_NORM] = math.sqrt(ops.fx * ops.fx + ops.fy * ops.fy + ops.fz * ops.fz)
-        rec[k, R_FE_NORM] = math.sqrt(ws.fe_x * ws.fe_x + ws.fe_y * ws.fe_y + ws.fe_z * ws.fe_z)
-        if k > 0:
-            rec[k, R_FM_RATE] = math.sqrt((ops.fx - rec[k - 1, R_FM]) ** 2 + (ops.fy - rec[k - 1, R_FM + 1]) ** 2
-                                          + (ops.fz - rec[k - 1, R_FM + 2]) ** 2) / dt
+        SM.summary_tick(summ, k, ops.fx, ops.fy, ops.fz, ops.video_contact, ops.sigma_m, ops.jump_n,
+                        ws.fe_x, ws.fe_y, ws.fe_z)
+        if record:
+            _record(rec, k, t, dt, ops, tps, ws, os_)
         k += 1
         if os_.done != 0:
             if done_tick < 0:
@@ -181,7 +197,8 @@ def _loop(
 
 @dataclass
 class TrialResult:
-    """Recorded time series (``rec``, columns R_*) and per-trial data of one run."""
+    """Recorded time series (``rec``, columns R_*; no rows unless recorded) and per-trial
+    data of one run."""
 
     scenario: Scenario
     rec: np.ndarray
@@ -236,27 +253,29 @@ def build_params(sc: Scenario) -> dict[str, np.ndarray]:
                         max_cmd_age_s=t.max_cmd_age_s, clock_offset_s=0.0, clock_synced=1,
                         # the simulated channel never queues commands behind a stall: no lateness check
                         # (the runtime sets cmd_age_ref_s from its clock estimate), no workspace bound
-                        cmd_age_ref_s=-1.0, max_cmd_late_s=t.max_cmd_late_s, ws_half_m=0.0)
+                        cmd_age_ref_s=-1.0, max_cmd_late_s=t.max_cmd_late_s, ws_half_m=0.0,
+                        fs_alpha=lowpass_alpha(sc.world.force_cutoff_hz, dt))
     wc = sc.world
     o = sc.operator
     targets, start = task_geometry(sc)
-    w_p = make_record(W.WORLD_PARAMS, dt_s=dt, env_nx=n[0], env_ny=n[1], env_nz=n[2], env_d_m=d,
-                      env_u0_m=u0, env_v0_m=v0, env_cell_u_m=cu, env_cell_v_m=cv, env_nu=nu, env_nv=nv,
-                      env_b_n_s_per_m=wc.damping_n_s_per_m,
-                      contact_model=W.CONTACT_HUNT_CROSSLEY if wc.contact_model == "hunt-crossley" else 0,
-                      hc_lambda_n_s_per_m2=wc.hc_lambda_n_s_per_m2,
-                      slave_mass_kg=wc.slave_mass_kg, slave_b_n_s_per_m=wc.slave_b_n_s_per_m,
-                      fs_noise_n=wc.force_noise_n, fs_bias_x_n=wc.force_bias_n[0], fs_bias_y_n=wc.force_bias_n[1],
-                      fs_bias_z_n=wc.force_bias_n[2], fs_cutoff_hz=wc.force_cutoff_hz,
-                      ds_noise_m=wc.distance_noise_m, ds_noise_rel=wc.distance_noise_rel,
-                      ds_min_m=wc.distance_min_m, ds_max_m=wc.distance_max_m,
-                      ds_period_ticks=max(1, int(round(sc.rate_hz / wc.distance_rate_hz))),
-                      cam_period_ticks=sc.rate_hz / wc.fps,
-                      cam_latency_ticks=int(round(wc.camera_latency_s / dt)),
-                      dev_mass_kg=wc.device_mass_kg, dev_b_n_s_per_m=wc.device_b_n_s_per_m,
-                      dev_f_max_n=wc.device_f_max_n, dev_resolution_m=wc.device_resolution_m,
-                      dev_workspace_m=wc.device_workspace_m, dev_vel_cutoff_hz=wc.device_vel_cutoff_hz,
-                      dev_x0=start[0], dev_y0=start[1], dev_z0=start[2])
+    w_v = dict(dt_s=dt, env_nx=n[0], env_ny=n[1], env_nz=n[2], env_d_m=d,
+               env_u0_m=u0, env_v0_m=v0, env_cell_u_m=cu, env_cell_v_m=cv, env_nu=nu, env_nv=nv,
+               env_b_n_s_per_m=wc.damping_n_s_per_m,
+               contact_model=W.CONTACT_HUNT_CROSSLEY if wc.contact_model == "hunt-crossley" else 0,
+               hc_lambda_n_s_per_m2=wc.hc_lambda_n_s_per_m2,
+               slave_mass_kg=wc.slave_mass_kg, slave_b_n_s_per_m=wc.slave_b_n_s_per_m,
+               fs_noise_n=wc.force_noise_n, fs_bias_x_n=wc.force_bias_n[0], fs_bias_y_n=wc.force_bias_n[1],
+               fs_bias_z_n=wc.force_bias_n[2], fs_cutoff_hz=wc.force_cutoff_hz,
+               ds_noise_m=wc.distance_noise_m, ds_noise_rel=wc.distance_noise_rel,
+               ds_min_m=wc.distance_min_m, ds_max_m=wc.distance_max_m,
+               ds_period_ticks=max(1, int(round(sc.rate_hz / wc.distance_rate_hz))),
+               cam_period_ticks=sc.rate_hz / wc.fps,
+               cam_latency_ticks=int(round(wc.camera_latency_s / dt)),
+               dev_mass_kg=wc.device_mass_kg, dev_b_n_s_per_m=wc.device_b_n_s_per_m,
+               dev_f_max_n=wc.device_f_max_n, dev_resolution_m=wc.device_resolution_m,
+               dev_workspace_m=wc.device_workspace_m, dev_vel_cutoff_hz=wc.device_vel_cutoff_hz,
+               dev_x0=start[0], dev_y0=start[1], dev_z0=start[2])
+    w_p = make_record(W.WORLD_PARAMS, w_v, **W.derived_world_params(w_v))
     liver = o.task == "liver"
     o_p = make_record(O.OPERATOR_PARAMS, dt_s=dt, hand_k_n_per_m=o.hand_k_n_per_m, hand_b_n_s_per_m=o.hand_b_n_s_per_m,
                       v_approach_m_per_s=o.velocity_m_per_s, rt_haptic_s=o.rt_haptic_s, rt_visual_s=o.rt_visual_s,
@@ -268,7 +287,8 @@ def build_params(sc: Scenario) -> dict[str, np.ndarray]:
                       slow_gap_m=o.slow_gap_m, slow_factor=o.slow_factor,
                       move_and_wait=int(o.move_and_wait if o.move_and_wait is not None else liver),
                       wait_tol_m=o.wait_tol_m, hover_height_m=o.hover_height_m, v_move_m_per_s=o.v_move_m_per_s,
-                      idle_s=o.idle_s, weber_stiffness=o.weber_stiffness, nx=n[0], ny=n[1], nz=n[2], d_m=d)
+                      idle_s=o.idle_s, weber_stiffness=o.weber_stiffness, nx=n[0], ny=n[1], nz=n[2], d_m=d,
+                      perception_lag_ticks=int(o.perception_delay_s / dt + 0.5))
     ch = []
     net = sc.network
     for delay in (net.forward_s, net.backward_s, net.backward_s, net.backward_s):
@@ -319,16 +339,21 @@ def top_cells(sc: Scenario) -> np.ndarray:
     return TOPS.new_cells(len(sc.world.areas), reported)
 
 
-def run_trial(sc: Scenario, record: bool = True) -> TrialResult:
-    """Run one trial; returns the recording and the metrics (SPEC §6)."""
-    from mdteleop.sim.metrics import compute_metrics
+_NO_DRAWS = np.random.default_rng(0)  # the generator of channels that never draw (never drawn from)
 
+
+def run_trial(sc: Scenario, record: bool = True) -> TrialResult:
+    """Run one trial; returns the metrics (SPEC §6) and, with ``record``, the time series."""
     pr = build_params(sc)
     dt = sc.dt_s
     n_ticks = int(round(sc.max_duration_s / dt))
     n_areas = len(sc.world.areas)
-    ss = np.random.SeedSequence(sc.seed)
-    rngs = [np.random.default_rng(s) for s in ss.spawn(6)]
+    # the six generators of the trial (channels 0-3, world sensors, operator); a channel that
+    # draws nothing (no jitter, loss or duplication) gets a shared stand-in instead of its own
+    seeds = np.random.SeedSequence(sc.seed).spawn(6)
+    rngs = [np.random.default_rng(seeds[i]) if C.channel_draws(p) else _NO_DRAWS
+            for i, p in enumerate(pr["channels"])]
+    rngs += [np.random.default_rng(seeds[4]), np.random.default_rng(seeds[5])]
 
     # OP
     k_init = np.asarray(sc.op.k_init_n_per_m, dtype=np.float64)
@@ -361,7 +386,8 @@ def run_trial(sc: Scenario, record: bool = True) -> TrialResult:
     perc_buf = np.zeros(max(2, int(sc.operator.perception_delay_s / dt) + 2))
     # channels
     chans = [C.ChannelBuffers(p) for p in pr["channels"]]
-    rec = np.zeros((n_ticks, N_REC))
+    rec = np.zeros((n_ticks if record else 0, N_REC))
+    summ = SM.new_summary()
     cargs = []
     for c in chans:
         cargs += [c.p, c.st, c.wheel, c.count]
@@ -370,7 +396,7 @@ def run_trial(sc: Scenario, record: bool = True) -> TrialResult:
                   top_st, pr["top"], cells, rls, fitbuf, geom, top_in, top_out,
                   w_st, pr["world"], env_k, cam_q, ranges, frame,
                   o_st, pr["operator"], targets, categories, results, perc_buf,
-                  *cargs, *rngs, rec)
+                  *cargs, *rngs, summ, rec)
     rec = rec[:n_run]
     packets = {}
     for name, c in zip(M.STREAM_NAMES, chans):
@@ -383,8 +409,8 @@ def run_trial(sc: Scenario, record: bool = True) -> TrialResult:
                          "duplicated": int(s["duplicated"]), "overflow": int(s["overflow"])}
     true_k = true_stiffness(sc, targets)  # ground truth for identification errors
     o = o_st[0]
-    res = TrialResult(scenario=sc, rec=rec if record else rec[:0], touches=results, targets=targets,
-                      true_k=true_k, packets=packets, top_cells=cells.copy(), op_map=kmap.copy(),
+    res = TrialResult(scenario=sc, rec=rec, touches=results, targets=targets,
+                      true_k=true_k, packets=packets, top_cells=cells, op_map=kmap,
                       operator_done_s=float(o["t_done_s"]) if o["done"] else math.nan)
-    res.metrics = compute_metrics(res, rec)
+    res.metrics = SM.metrics_from_summary(res, summ, n_run, float(op_st[0]["energy_j"]))
     return res

@@ -298,8 +298,13 @@ def main() -> None:
     except ImportError:
         from click import exceptions as cx
 
+    args = sys.argv[1:]
+    if "--console" in args:
+        from mdteleop.cli.net_cmds import optional_values
+
+        args = optional_values(args)
     try:
-        rc = app(standalone_mode=False)
+        rc = app(args=args, standalone_mode=False)
     except cx.NoArgsIsHelpError as e:  # bare 'mdteleop' or a group without a command
         typer.echo(e.ctx.get_help() if e.ctx is not None else str(e), err=True)
         sys.exit(2)

@@ -134,6 +134,11 @@ def top_cmd(
     duration: Optional[str] = typer.Option(None, help="serve this long, e.g. '60s' (default: until SIGTERM/Ctrl-C)"),
     once: bool = typer.Option(False, help="exit when the first operator session is over and the robot is in safe stop"),
     robot: str = typer.Option("sim", help="robot back-end: 'sim' or package.module:Class"),
+    camera: str = typer.Option("sim", help="video for the operator console: 'sim' (state frames, drawn in 3D), 'pattern' "
+                               "(synthetic JPEG frames carrying their number and capture time), 'opencv:N' or "
+                               "package.module:Class (a CameraBackend); frame rate: --fps"),
+    camera_size: str = typer.Option("640x480", help="image frame size WIDTHxHEIGHT [px]"),
+    camera_quality: int = typer.Option(75, help="JPEG quality of image frames, 1..100"),
     arm_window: Optional[str] = typer.Option(None, help="how long an ARM request enables a re-arm (default 1 s)"),
     log_rate: Optional[str] = typer.Option(None, help="rate of the per-tick log topics (default 1000 Hz)"),
     realtime: bool = typer.Option(True, "--realtime/--no-realtime", help="ask for SCHED_FIFO (warns when refused)"),
@@ -152,6 +157,7 @@ def top_cmd(
     config: Optional[Path] = typer.Option(None, help="scenario TOML file; flags override it"),
 ) -> None:
     """Teleoperator station: the TOP controller with the simulated robot, environment, sensors and camera."""
+    from mdteleop.rt.cameras import CameraFeed, VideoSender, check_camera_spec, parse_size
     from mdteleop.rt.common import Reporter
     from mdteleop.rt.devices import BackendUnavailable
     from mdteleop.rt.robots import make_robot
@@ -166,19 +172,35 @@ def top_cmd(
         window = _positive(arm_window, "time", "--arm-window")
         lrate = _log_rate(log_rate)
         try:
+            check_camera_spec(camera)
+            cam_w, cam_h = parse_size(camera_size)
+            if not 1 <= camera_quality <= 100:
+                raise ValueError(f"--camera-quality {camera_quality} not in 1..100")
             rb = make_robot(robot, sc)
         except (ValueError, BackendUnavailable) as e:
             raise _Bad(str(e)) from None
-        lg = _open_log(log, "top", sc, psk, {"listen": f"{addr[0]}:{addr[1]}", "robot": robot})
+        video = None
+        if camera != "sim":
+            try:
+                video = VideoSender(CameraFeed(camera, width=cam_w, height=cam_h, fps=sc.world.fps, quality=camera_quality))
+            except (ValueError, BackendUnavailable) as e:
+                rb.close()
+                raise _Bad(str(e)) from None
+        lg = _open_log(log, "top", sc, psk, {"listen": f"{addr[0]}:{addr[1]}", "robot": robot, "camera": camera})
         reporter = Reporter("top", lg, quiet=quiet)
         try:
             rt = TopRuntime(sc, psk, addr, robot=rb, log=lg, reporter=reporter, log_rate_hz=lrate,
-                            arm_window_s=window or 1.0, once=once)
+                            arm_window_s=window or 1.0, once=once, video=video)
         except OSError as e:
             _discard_log(lg)
+            if video is not None:
+                video.close()
             raise _Bad(str(e.strerror or e)) from None
     except _Bad as e:
         _fail(str(e))
+    if video is not None:
+        reporter.line(f"camera {camera}: {cam_w}x{cam_h} JPEG q{camera_quality} at {sc.world.fps:g} fps (worker pid "
+                      f"{video.camera.proc.pid})")
     reporter.line(f"{rt.describe()}; {key_line(psk)}")
     try:
         stats = rt.run(serve_s, realtime=realtime)
@@ -202,7 +224,17 @@ def op_cmd(
                                              "(refused if the file exists, unless --force)"),
     force: bool = typer.Option(False, help="overwrite an existing --json file"),
     bind: Optional[str] = typer.Option(None, help="local UDP address (default: any address, any free port)"),
-    device: str = typer.Option("sim", help="haptic device: sim, forcedimension, openhaptics or package.module:Class"),
+    device: str = typer.Option("sim", help="haptic device: sim, pointer (the console page's pointer and arrow keys; "
+                               "needs --console), forcedimension, openhaptics or package.module:Class"),
+    console: Optional[str] = typer.Option(None, "--console", help="serve the operator console in the browser at "
+                                          "[HOST][:PORT] (default 127.0.0.1, a free port; the URL with its token is "
+                                          "printed); '--console' alone takes the default"),
+    console_remote: bool = typer.Option(False, "--console-remote", help="allow --console on a non-loopback address "
+                                        "(anyone who reaches it with the token can drive the OP)"),
+    console_feed_fd: Optional[int] = typer.Option(None, "--console-feed-fd", hidden=True,
+                                                  help="feed socket inherited from 'mdteleop console'"),
+    force_limit: Optional[str] = typer.Option(None, help="force limit line of the console (default 4 N, the paper's "
+                                              "Experiment B)"),
     auto_rearm: bool = typer.Option(False, help="the simulated operator re-arms the TOP by itself after a safe stop once "
                                     "the link is fresh (for unattended experiments; off by default)"),
     connect_timeout: Optional[str] = typer.Option(None, help="give up when the TOP has not answered and armed in this "
@@ -234,6 +266,8 @@ def op_cmd(
     from mdteleop.rt.devices import BackendUnavailable, make_device
     from mdteleop.rt.op import OpRuntime
 
+    con = None  # (feed, console process or None, url or None)
+
     try:
         psk = _key(key)
         sc = _scenario(config, dict(method=method, limit=limit, velocity=velocity, k_init=k_init, stiffness=stiffness, fps=fps,
@@ -251,27 +285,53 @@ def op_cmd(
                 raise _Bad(str(e)) from None
             if log is not None and Path(log).resolve() == Path(json_path).resolve():
                 raise _Bad(f"--log and --json name the same file {str(json_path)!r}")
+        flimit = _positive(force_limit, "force", "--force-limit")
+        if device == "pointer" and console is None and console_feed_fd is None:
+            raise _Bad("--device pointer needs --console (the console page is the pointer)")
         try:
             dev = make_device(device, sc)
         except (ValueError, BackendUnavailable) as e:
             raise _Bad(str(e)) from None
+        try:
+            con = _start_console(console, console_remote, console_feed_fd, sc, device, 4.0 if flimit is None else flimit)
+        except _Bad:
+            dev.close()
+            raise
+        if device == "pointer":
+            dev.attach(con[0])
         lg = _open_log(log, "op", sc, psk, {"connect": f"{addr[0]}:{addr[1]}", "device": device})
-        reporter = Reporter("op", lg, quiet=quiet)
+        if con is not None:
+            from mdteleop.console.feed import ConsoleReporter
+
+            reporter = ConsoleReporter("op", lg, con[0], quiet=quiet)
+        else:
+            reporter = Reporter("op", lg, quiet=quiet)
         try:
             rt = OpRuntime(sc, psk, addr, bind=bind_addr, device=dev, log=lg, reporter=reporter, log_rate_hz=lrate,
-                           auto_rearm=auto_rearm, connect_timeout_s=timeout or 10.0, max_delay_s=mdelay or 4.0)
+                           auto_rearm=auto_rearm, connect_timeout_s=timeout or 10.0, max_delay_s=mdelay or 4.0,
+                           console=None if con is None else con[0])
         except (OSError, ValueError) as e:
             _discard_log(lg)
             dev.close()
+            _stop_console(con)
             raise _Bad(str(getattr(e, "strerror", None) or e)) from None
     except _Bad as e:
         _fail(str(e))
     reporter.line(rt.describe())
+    if con is not None and con[2] is not None:
+        reporter.line(f"console: {con[2]}")
+        if console_remote:
+            reporter.line("warning: the console listens on a non-loopback address: anyone who reaches it with the "
+                          "token can drive the OP")
     code = 0
     try:
         stats = rt.run(realtime=realtime)
         payload = rt.result(stats)
         rt.write_final(payload)
+        if con is not None:
+            from mdteleop.console.launch import result_summary
+
+            con[0].result(result_summary(payload))
         if json_path is not None:
             try:
                 write_json_atomic(json_path, payload)
@@ -303,10 +363,52 @@ def op_cmd(
             code = 3
     finally:
         rt.close()
+        _stop_console(con)
         if lg is not None:
             lg.close()
     if code:
         raise typer.Exit(code)
+
+
+def _start_console(address, remote: bool, feed_fd, sc, device: str, force_limit_n: float):
+    """(feed, console process, url) for ``op --console``; (feed, None, None) for an inherited feed; None without."""
+    from mdteleop.console import feed as F
+    from mdteleop.console.launch import ConsoleProcess, op_hello, open_feed, require_server_library
+
+    if address is None and feed_fd is None:
+        return None
+    if address is not None and feed_fd is not None:
+        raise _Bad("--console and --console-feed-fd exclude each other")
+    proc = url = None
+    if feed_fd is not None:
+        try:
+            feed = open_feed(feed_fd)
+        except ValueError as e:
+            raise _Bad(str(e)) from None
+    else:
+        from mdteleop.console.server import ConsoleAddressError, bind_console, console_url, new_token, parse_console_address
+
+        try:
+            require_server_library()
+            host, port = parse_console_address(address)
+            lsock = bind_console(host, port, allow_remote=remote)
+        except (ImportError, ConsoleAddressError) as e:
+            raise _Bad(str(e)) from None
+        token = new_token()
+        url = console_url(lsock, token)
+        op_end, con_end = F.socket_pair()
+        proc = ConsoleProcess(lsock, con_end, token, force_limit_n=force_limit_n, allow_remote=remote)
+        feed = F.OpConsoleFeed(op_end)
+    feed.hello(op_hello(sc, device, force_limit_n))
+    return feed, proc, url
+
+
+def _stop_console(con) -> None:
+    if con is None:
+        return
+    con[0].close()
+    if con[1] is not None:
+        con[1].close()
 
 
 def relay_cmd(
@@ -396,6 +498,21 @@ def summarize_cmd(
         typer.echo(json.dumps(clean_json(d), indent=2, sort_keys=True))
     else:
         typer.echo(format_summary(d, max_events=max_events))
+
+
+OPTIONAL_VALUE = {"--console": "auto"}  # options whose value may be left out ('op --console')
+
+
+def optional_values(args: list[str]) -> list[str]:
+    """``--console`` without a value (last, or followed by another option) becomes ``--console=auto``:
+    click has no options with an optional value."""
+    out = []
+    for i, a in enumerate(args):
+        if a in OPTIONAL_VALUE and (i + 1 == len(args) or args[i + 1].startswith("-")):
+            out.append(f"{a}={OPTIONAL_VALUE[a]}")
+        else:
+            out.append(a)
+    return out
 
 
 def register(app: typer.Typer) -> None:

@@ -74,6 +74,7 @@ V_CONTACT = 7  # 1.0 if the frame shows the slave touching the object
 V_DEPTH = 8  # deformation shown [m] (slave penetration)
 V_FORCE = 9  # contact force at capture [N] (for overlays; not seen by the operator)
 V_FRAME = 10  # frame index
+V_T_WALL = 11  # capture time on the TOP host's wall clock [s since the epoch] (0: unknown; for display latency)
 
 
 def new_msg(msg_type: int) -> np.ndarray:
@@ -179,6 +180,7 @@ class VideoFrame(_Msg):
     depth_m: float
     force_n: float
     frame: int
+    t_capture_wall_s: float = 0.0
     TYPE = MSG_VIDEO
 
 

@@ -40,6 +40,7 @@ from mdteleop.net.protocol import (
     REASON_SHUTDOWN,
     REASON_VERSION,
     ROLE_NAMES,
+    VIDEO,
     Arm,
     Bye,
     Confirm,
@@ -455,6 +456,15 @@ class Link:
         """Send one video frame payload; returns datagrams sent (0 when no peer is established)."""
         dest = self._dest()
         return 0 if dest is None else self.endpoint.send_frame(frame_id, frame, dest)
+
+    def send_video_chunks(self, chunks) -> int:
+        """Send VIDEO chunks of one frame (``protocol.split_frame``), e.g. a few per tick so that a
+        large frame never costs one control tick much; returns datagrams sent (0 without a peer)."""
+        dest = self._dest()
+        if dest is None:
+            return 0
+        ep = self.endpoint
+        return sum(ep.send_datagram(ep.sealer.seal(VIDEO, c.encode()), dest) for c in chunks)
 
     def send_arm(self, request_id: int, t_send_s: float | None = None) -> bool:
         """Ask the peer (the TOP) to re-arm; False when no peer is established."""

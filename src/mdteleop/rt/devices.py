@@ -15,6 +15,8 @@ Back-ends:
   ``forcedimension-core`` Python bindings.
 * ``openhaptics`` (:class:`OpenHapticsDevice`): 3D Systems Touch / Phantom devices
   through OpenHaptics (``libHD``) and the ``pyOpenHaptics`` bindings.
+* ``pointer`` (:class:`mdteleop.rt.pointer.PointerDevice`): the operator console's
+  pointer and arrow keys (``mdteleop op --console``); the force is shown, not rendered.
 * ``package.module:Class``: any class implementing :class:`HapticDevice`, constructed as
   ``Class(scenario)``.
 
@@ -352,12 +354,18 @@ def load_class(spec: str, base: type, what: str, builtin: tuple[str, ...] = ()) 
 
 
 def make_device(spec: str, sc: Scenario) -> HapticDevice:
-    """The device back-end named ``spec`` (``sim``, ``forcedimension``, ``openhaptics`` or ``module:Class``).
+    """The device back-end named ``spec`` (``sim``, ``pointer``, ``forcedimension``, ``openhaptics`` or
+    ``module:Class``).
 
     ``ValueError`` for an unknown name; :class:`BackendUnavailable` when the back-end's
     library or device is missing.
     """
-    cls = DEVICES.get(spec) or load_class(spec, HapticDevice, "device", tuple(DEVICES))
+    if spec == "pointer":
+        from mdteleop.rt.pointer import PointerDevice
+
+        cls = PointerDevice
+    else:
+        cls = DEVICES.get(spec) or load_class(spec, HapticDevice, "device", (*DEVICES, "pointer"))
     dev = cls(sc)
     if not (math.isfinite(dev.max_force_n) and dev.max_force_n > 0):
         raise ValueError(f"device {spec!r}: max_force_n={dev.max_force_n} must be finite and > 0")

@@ -88,7 +88,9 @@ class OpRuntime:
     seconds: ``connect_timeout_s`` for the handshake and the first arming,
     ``arm_timeout_s`` for one re-arm request, ``settle_s`` after the operator is done,
     ``max_delay_s`` the largest round trip the MDT shift can compensate (master history
-    length). ``log_rate_hz`` the rate of the per-tick log topics.
+    length). ``log_rate_hz`` the rate of the per-tick log topics. ``console`` an
+    :class:`~mdteleop.console.feed.OpConsoleFeed` (the operator console's non-blocking,
+    latest-wins feed; None: no console): polled and published to once per tick.
     """
 
     def __init__(
@@ -108,6 +110,7 @@ class OpRuntime:
         settle_s: float = 0.2,
         max_delay_s: float = 4.0,
         clock: Callable[[], float] = time.monotonic,
+        console=None,
     ) -> None:
         for name, v in (("log_rate_hz", log_rate_hz), ("connect_timeout_s", connect_timeout_s),
                         ("arm_timeout_s", arm_timeout_s), ("max_delay_s", max_delay_s)):
@@ -136,6 +139,8 @@ class OpRuntime:
         self.reporter = reporter if reporter is not None else Reporter("op", log)
         self.log_every = max(1, int(round(sc.rate_hz / min(log_rate_hz, sc.rate_hz))))
         self.auto_rearm = auto_rearm
+        self.console = console
+        self.loop_driver: LoopDriver | None = None
         self.connect_timeout_s = float(connect_timeout_s)
         self.arm_timeout_s = float(arm_timeout_s)
         self.settle_s = float(settle_s)
@@ -308,6 +313,11 @@ class OpRuntime:
                         typ = int(r[M.F_TYPE])
                         if decim or typ == M.MSG_STIFFNESS or typ == M.MSG_PLANE:
                             self.log.write_row(r)
+        con = self.console
+        if con is not None:
+            con.poll()
+            if con.take_arm():
+                self.request_arm(t_s, "console button")
         if self.device.arm_pressed():
             self.request_arm(t_s, "device button")
         if self._arm_pending:
@@ -343,6 +353,8 @@ class OpRuntime:
                                 f"{s[_IDX['delay_est_s']] * 1e3:.1f} ms)", t_s=t_s)
         t_trial = t_s - self.t0_s if started else math.nan
         self.device.output(t_trial if started else 0.0, f, display)
+        if con is not None:
+            con.publish_runtime(self, k, t_s, t_trial, x, v, f, s, rows, ib.frames)
 
         if started and self.phase in (PH_RUNNING, PH_SETTLING):
             op_state = self.device.operator_state if isinstance(self.device, SimulatedDevice) else None
@@ -404,7 +416,7 @@ class OpRuntime:
             if t_s > self.connect_timeout_s + self.arm_timeout_s:
                 self._fail(1, f"the TOP did not confirm the re-arm within {self.connect_timeout_s + self.arm_timeout_s:g} s")
         elif ph == PH_RUNNING:
-            if self.device.done:
+            if self.device.done or (self.console is not None and self.console.end_requested):
                 self.phase = PH_SETTLING
                 self.t_done_s = t_trial
             elif t_trial + self.dt_s >= self.sc.max_duration_s - 1e-9:
@@ -440,6 +452,7 @@ class OpRuntime:
         if took > 1.0:
             self.reporter.line(f"compiled the control code in {took:.1f} s (first run after an install or upgrade)")
         drv = LoopDriver("op", self.sc.rate_hz, self.reporter, self.log, realtime=realtime)
+        self.loop_driver = drv
         self._signals = StopSignals(drv.stop)
         with self._signals:
             try:

@@ -14,12 +14,14 @@ constructed as ``Class(scenario)``.
 
 from __future__ import annotations
 
+import time
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 
 import numpy as np
 
 from mdteleop.config import Scenario
+from mdteleop.core import messages as M
 from mdteleop.rt.devices import load_class
 from mdteleop.sim.sides import RemoteWorld
 
@@ -34,7 +36,9 @@ class Sensing:
     measured contact force on the slave (pushing it out of the object), ``ranges_m`` one
     reading per distance sensor (NaN: none this tick / out of range; the ray geometry is
     :attr:`RobotBackend.sensor_geometry`), ``frame`` a video frame row
-    (``core.messages`` VIDEO layout) when the camera produced one this tick, else None.
+    (``core.messages`` VIDEO layout) when the camera produced one this tick, else None;
+    its ``V_T_WALL`` is the capture time on this host's wall clock [s] (0: unknown), from
+    which the operator console computes the capture -> display latency.
     """
 
     x_m: Vec3
@@ -97,6 +101,8 @@ class SimulatedRobot(RobotBackend):
 
     def sense(self, tick: int) -> Sensing:
         xs, vs, f, ranges, frame = self.world.sense(tick - self._tick0)
+        if frame is not None:  # captured (tick - tick0) * dt - t_capture ago (the camera's latency)
+            frame[M.V_T_WALL] = time.time() - ((tick - self._tick0) * self.sc.dt_s - frame[M.V_T_CAPTURE])
         return Sensing(xs, vs, (float(f[0]), float(f[1]), float(f[2])), ranges, frame)
 
     def actuate(self, force_n: Vec3) -> None:

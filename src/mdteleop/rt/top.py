@@ -108,6 +108,8 @@ class TopRuntime:
     the per-tick topics (trace, commands, telemetry, video); model updates and events are
     always logged. ``arm_window_s`` [s] see the module docstring. ``once``: stop after the
     first OP session has ended and the station is in safe stop. ``clock`` the link clock.
+    ``video`` a :class:`~mdteleop.rt.cameras.VideoSender` (image frames of a camera worker,
+    paced a few VIDEO datagrams per tick; None: state frames only).
     """
 
     def __init__(
@@ -123,6 +125,7 @@ class TopRuntime:
         arm_window_s: float = 1.0,
         once: bool = False,
         clock: Callable[[], float] = time.monotonic,
+        video=None,
     ) -> None:
         if not (math.isfinite(log_rate_hz) and log_rate_hz > 0):
             raise ValueError(f"log_rate_hz={log_rate_hz} must be > 0")
@@ -148,6 +151,7 @@ class TopRuntime:
         self.log_every = max(1, int(round(sc.rate_hz / min(log_rate_hz, sc.rate_hz))))
         self.arm_window_s = float(arm_window_s)
         self.once = once
+        self.video = video
         self.counters = TopCounters()
         self.t_s = 0.0
         self._k = 0  # tick index of the current tick
@@ -199,6 +203,8 @@ class TopRuntime:
             "link_state": self.link.state.value,
         }
         d.update({f"rt_{k}": v for k, v in self.counters.__dict__.items()})
+        if self.video is not None:
+            d.update(self.video.counters())
         d.update({f"endpoint_{k}": v for k, v in self.endpoint.counters.as_dict().items()})
         d.update({f"link_{k}": v for k, v in self.link.counters.as_dict().items()})
         return d
@@ -277,6 +283,8 @@ class TopRuntime:
         if self.link.established and len(out):
             c.datagrams_sent += self.link.send_rows(out)
             c.rows_sent += len(out)
+        if self.video is not None:
+            self.video.tick(self.link)
         status = int(st["status"])
         if status != prev:
             self._on_status(prev, status, t_s, fault)
@@ -461,6 +469,8 @@ class TopRuntime:
 
     def close(self) -> None:
         self.shutdown()
+        if self.video is not None:
+            self.video.close()
         self.robot.close()
         self.endpoint.close()
 

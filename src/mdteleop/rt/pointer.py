@@ -1,0 +1,193 @@
+"""The operator console's pointer and arrow keys as the master device (``--device pointer``).
+
+Anyone with a mouse can drive the OP: the console page sends the handle target of a drag
+(absolute, world frame [m]) or the velocity of held arrow keys [m/s]; this device turns
+them into the position and velocity the OP station reads every control tick. There is no
+motor: the force the station renders (Eq. 1) is computed exactly as for a real device and
+shown on the page (bar, colour, optional sound), and it is sent to the TOP in the commands
+as usual (the slave applies it to the object, Eq. 2).
+
+How browser input (60-240 Hz, irregular) becomes a 1 kHz signal:
+
+* **Drag: first-order hold over the input period.** Each new target starts a straight ramp
+  from the handle's current position to the target, lasting the measured input period
+  (EWMA of the arrival intervals, clamped to 4..50 ms) or longer if the ramp would exceed
+  ``v_max_m_per_s``; after the ramp the handle holds. The position is continuous, the
+  velocity is the ramp's (piecewise constant, no differentiation noise), and the added
+  lag is one input period (about 16 ms at 60 Hz). Extrapolating instead would overshoot
+  into the object at every stop of the hand.
+* **Arrow keys: constant velocity, integrated here.** While keys are held the handle moves
+  at exactly the page's velocity (the target speeds of Experiment A: 5, 10, 20, 35 cm/s),
+  one ``dt`` per tick, whatever the browser's event timing.
+* **Workspace.** The handle stays in a cube of edge ``world.device_workspace_m`` centred on
+  the start position (10 cm above the object).
+* **The page goes away** (tab closed or reloaded, console process gone, no message for
+  the feed's ``silence_s``): the handle is *released*. A released handle of a real device
+  is pushed out of the virtual wall by the rendered force; here it moves with velocity
+  ``F / release_damping`` (at most ``v_max``), so the penetration and with it the force
+  decay to zero within tens of milliseconds (time constant ``b / k``: 2 ms at 25 N/cm,
+  50 ms at 1 N/cm) and the slave stops pressing on the object.
+
+End of a trial (:attr:`done`): the operator's "end trial" request from the page, or, with
+``end_after_release_s`` set, that long after the force returned to zero following a touch
+(one approach-press-release per trial, like Experiment A and ``simulate``).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from mdteleop.config import Scenario
+from mdteleop.rt.devices import Display, HapticDevice, Vec3, _start_position
+
+CONTACT_FORCE_N = 0.02  # [N] a touch, as the haptic contact metric counts it (sim.metrics)
+
+
+class PointerDevice(HapticDevice):
+    """The console page as the master; see the module docstring.
+
+    ``feed`` the OP's :class:`~mdteleop.console.feed.OpConsoleFeed` (its ``pointer`` input and
+    ``end_requested``), attachable later with :meth:`attach`. ``v_max_m_per_s`` [m/s] the
+    handle's fastest motion; ``release_damping_n_s_per_m`` [N s/m] of the released handle
+    (stable while ``k dt / b < 2``: up to 10^4 N/m at 1 kHz for 5 N s/m);
+    ``end_after_release_s`` [s] or None.
+    """
+
+    name = "pointer"
+    MIN_PERIOD_S = 0.004
+    MAX_PERIOD_S = 0.05
+
+    def __init__(self, sc: Scenario, feed=None, *, v_max_m_per_s: float = 0.5, release_damping_n_s_per_m: float = 5.0,
+                 end_after_release_s: float | None = 0.5) -> None:
+        for name, v in (("v_max_m_per_s", v_max_m_per_s), ("release_damping_n_s_per_m", release_damping_n_s_per_m)):
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name}={v} must be finite and > 0")
+        if end_after_release_s is not None and not (math.isfinite(end_after_release_s) and end_after_release_s >= 0):
+            raise ValueError(f"end_after_release_s={end_after_release_s} must be >= 0 or None")
+        self.dt_s = sc.dt_s
+        self.max_force_n = float(sc.world.device_f_max_n)
+        self.start_m = np.array(_start_position(sc), dtype=np.float64)
+        half = sc.world.device_workspace_m / 2.0
+        self.lo = self.start_m - half
+        self.hi = self.start_m + half
+        self.v_max = float(v_max_m_per_s)
+        self.b_release = float(release_damping_n_s_per_m)
+        self.end_after_release_s = end_after_release_s
+        self.feed = feed
+        self.x = self.start_m.copy()
+        self.v = np.zeros(3)
+        self._force = np.zeros(3)
+        self._seq = 0
+        self._epoch = -1
+        self._t_last_in = -math.inf
+        self.period_s = 1.0 / 60.0  # input period estimate [s]
+        self._ramp_v = np.zeros(3)
+        self._ramp_to = self.x.copy()
+        self._ramp_left = 0  # ticks
+        self._started = False
+        self._touched = False
+        self._free_ticks = 0
+        self._done = False
+        self.released_ticks = 0  # ticks the handle spent released (page gone)
+
+    def attach(self, feed) -> None:
+        self.feed = feed
+
+    # ---- HapticDevice
+
+    def read(self) -> tuple[Vec3, Vec3]:
+        p = None if self.feed is None else self.feed.pointer
+        if p is None or not p.connected:
+            self._release()
+        else:
+            if p.epoch != self._epoch:  # control (re)gained: start from where the handle is
+                self._epoch = p.epoch
+                self._ramp_left = 0
+                self._seq = p.seq
+            if p.keys:
+                self._ramp_left = 0
+                self._seq = p.seq
+                self._move(np.asarray(p.velocity_m_per_s, dtype=np.float64))
+            else:
+                if p.seq != self._seq:
+                    self._seq = p.seq
+                    if p.dragging:
+                        self._new_target(np.asarray(p.target_m, dtype=np.float64), p.t_recv_s)
+                    else:
+                        self._ramp_left = 0
+                self._ramp_tick()
+        x, v = self.x, self.v
+        return (float(x[0]), float(x[1]), float(x[2])), (float(v[0]), float(v[1]), float(v[2]))
+
+    def output(self, t_s: float, force_n: Vec3, display: Display) -> None:
+        f = self._force
+        f[0], f[1], f[2] = force_n
+        if not self._started:
+            return
+        if self.feed is not None and self.feed.end_requested:
+            self._done = True
+        fn = math.sqrt(f[0] * f[0] + f[1] * f[1] + f[2] * f[2])
+        if fn > CONTACT_FORCE_N:
+            self._touched = True
+            self._free_ticks = 0
+        elif self._touched and self.end_after_release_s is not None:
+            self._free_ticks += 1
+            if self._free_ticks * self.dt_s >= self.end_after_release_s:
+                self._done = True
+
+    def start(self, t_s: float) -> None:
+        self._started = True
+
+    @property
+    def done(self) -> bool:
+        return self._done
+
+    def forces_off(self) -> None:
+        """Nothing to turn off (no motor); the force shown on the page is the station's."""
+
+    # ---- motion
+
+    def _clamp(self) -> None:
+        np.clip(self.x, self.lo, self.hi, out=self.x)
+
+    def _move(self, v: np.ndarray) -> None:
+        n = float(np.linalg.norm(v))
+        if n > self.v_max:
+            v = v * (self.v_max / n)
+        before = self.x.copy()
+        self.x += v * self.dt_s
+        self._clamp()
+        self.v = (self.x - before) / self.dt_s
+
+    def _release(self) -> None:
+        """The handle let go: pushed out by the rendered force against a damper."""
+        self.released_ticks += 1
+        self._ramp_left = 0
+        self._move(self._force / self.b_release)
+
+    def _new_target(self, target: np.ndarray, t_recv_s: float) -> None:
+        gap = t_recv_s - self._t_last_in
+        self._t_last_in = t_recv_s
+        if 0.0 < gap < 0.25:
+            self.period_s += 0.2 * (min(max(gap, self.MIN_PERIOD_S), self.MAX_PERIOD_S) - self.period_s)
+        target = np.clip(target, self.lo, self.hi)
+        d = target - self.x
+        dist = float(np.linalg.norm(d))
+        dur = max(self.period_s, dist / self.v_max, self.dt_s)
+        n = max(1, int(math.ceil(dur / self.dt_s - 1e-9)))
+        self._ramp_to = target
+        self._ramp_v = d / (n * self.dt_s)
+        self._ramp_left = n
+
+    def _ramp_tick(self) -> None:
+        if self._ramp_left > 0:
+            self._ramp_left -= 1
+            if self._ramp_left == 0:
+                self.x = self._ramp_to.copy()
+            else:
+                self.x += self._ramp_v * self.dt_s
+            self.v = self._ramp_v.copy()
+        else:
+            self.v[:] = 0.0

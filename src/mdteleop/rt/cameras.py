@@ -54,8 +54,12 @@ IMAGE_HEAD = struct.Struct("<4sIQHH")
 CHUNKS_PER_TICK = 4  # VIDEO datagrams sent per control tick at most
 MAX_SIDE = 4096  # [px] largest image side accepted
 WORKER_START_S = 20.0  # [s] the worker must report ready within this time (imports, opening the camera)
-PATTERN_BLOCK = 16  # [px] side of one code block of the pattern
 PATTERN_BITS = 56  # 16 bits frame number, 40 bits capture time [ms] mod 2^40
+
+
+def pattern_block(width: int) -> int:
+    """Side [px] of one code block of a pattern frame ``width`` px wide (16 px at most, 6 at least)."""
+    return max(6, min(16, width // (PATTERN_BITS + 2)))
 
 
 def encode_image_frame(frame_no: int, t_capture_ns: int, width: int, height: int, jpeg: bytes) -> bytes:
@@ -112,7 +116,7 @@ class CameraBackend(ABC):
 
 class PatternCamera(CameraBackend):
     """Synthetic frames for latency tests: a moving gradient and bar (so motion shows), and a row
-    of :data:`PATTERN_BITS` black/white blocks of :data:`PATTERN_BLOCK` px at the top left between
+    of :data:`PATTERN_BITS` black/white blocks (:func:`pattern_block` px) at the top left between
     two white marker blocks: bits 0-15 the frame number, 16-55 the capture time in ms (mod 2^40),
     least significant first. :func:`decode_pattern` reads them back (from a decoded JPEG, a
     canvas or a screenshot)."""
@@ -121,9 +125,10 @@ class PatternCamera(CameraBackend):
 
     def __init__(self, width: int, height: int) -> None:
         super().__init__(width, height)
-        need = (PATTERN_BITS + 2) * PATTERN_BLOCK
-        if width < need or height < 3 * PATTERN_BLOCK:
-            raise ValueError(f"camera 'pattern' needs at least {need}x{3 * PATTERN_BLOCK} px, got {width}x{height}")
+        self.block = pattern_block(width)
+        need = (PATTERN_BITS + 2) * self.block
+        if width < need or height < 3 * self.block:
+            raise ValueError(f"camera 'pattern' needs at least {need}x{3 * self.block} px, got {width}x{height}")
         y, x = np.mgrid[0:height, 0:width]
         self._base = ((x * 255) // max(1, width - 1)).astype(np.uint8), ((y * 255) // max(1, height - 1)).astype(np.uint8)
 
@@ -135,8 +140,8 @@ class PatternCamera(CameraBackend):
         img[..., 1] = gy
         img[..., 2] = (frame_no * 4) & 0xFF
         bar = (frame_no * 8) % self.width
-        img[3 * PATTERN_BLOCK:, bar:bar + 12] = 255
-        draw_code(img, pattern_bits(frame_no, t_ns // 1_000_000))
+        img[3 * self.block:, bar:bar + 12] = 255
+        draw_code(img, pattern_bits(frame_no, t_ns // 1_000_000), self.block)
         return img, t_ns
 
 
@@ -145,8 +150,7 @@ def pattern_bits(frame_no: int, t_ms: int) -> list[int]:
     return [(v >> i) & 1 for i in range(PATTERN_BITS)]
 
 
-def draw_code(img: np.ndarray, bits: list[int]) -> None:
-    b = PATTERN_BLOCK
+def draw_code(img: np.ndarray, bits: list[int], b: int) -> None:
     img[0:2 * b, 0:(len(bits) + 2) * b] = 0
     img[b // 2:b // 2 + b, 0:b] = 255  # start marker
     for i, bit in enumerate(bits):
@@ -154,10 +158,11 @@ def draw_code(img: np.ndarray, bits: list[int]) -> None:
     img[b // 2:b // 2 + b, (len(bits) + 1) * b:(len(bits) + 2) * b] = 255  # end marker
 
 
-def decode_pattern(rgb: np.ndarray, scale: float = 1.0) -> tuple[int, int] | None:
-    """(frame number, capture time [ms] mod 2^40) from a pattern image (``scale``: displayed px
-    per source px); None when the markers are not there."""
-    b = PATTERN_BLOCK * scale
+def decode_pattern(rgb: np.ndarray, width: int | None = None) -> tuple[int, int] | None:
+    """(frame number, capture time [ms] mod 2^40) from a pattern image, possibly scaled (``width``
+    the source frame's width [px], default the image's); None when the markers are not there."""
+    src_w = width or rgb.shape[1]
+    b = pattern_block(src_w) * rgb.shape[1] / src_w
     y = int(b)  # centre row of the code blocks
     if y >= rgb.shape[0]:
         return None

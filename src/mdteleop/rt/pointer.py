@@ -18,9 +18,17 @@ How browser input (60-240 Hz, irregular) becomes a 1 kHz signal:
   into the object at every stop of the hand.
 * **Arrow keys: constant velocity, integrated here.** While keys are held the handle moves
   at exactly the page's velocity (the target speeds of Experiment A: 5, 10, 20, 35 cm/s),
-  one ``dt`` per tick, whatever the browser's event timing.
-* **Workspace.** The handle stays in a cube of edge ``world.device_workspace_m`` centred on
-  the start position (10 cm above the object).
+  one ``dt`` per tick, whatever the browser's event timing. The page repeats the key state
+  every 100 ms; when no repeat came for :attr:`PointerDevice.KEY_HOLD_S` (a frozen page) the
+  handle stops.
+* **Before the trial starts** (the TOP not yet armed) the handle stays at the start
+  position whatever the page sends, like the simulated device: a robot that is not following
+  yet must not find the master somewhere else (MDT's rule 2 would then hide the surface).
+* **Workspace.** Along the object's surface the handle stays within
+  ``world.device_workspace_m / 2`` of the start position; along its normal from
+  ``depth_below_m`` (15 cm) under the surface to ``device_workspace_m / 2`` above the start.
+  The depth lets the hand follow MDT's displaced plane (Experiment A's largest shift limit
+  is 12 cm) as a real device's handle does.
 * **The page goes away** (tab closed or reloaded, console process gone, no message for
   the feed's ``silence_s``): the handle is *released*. A released handle of a real device
   is pushed out of the virtual wall by the rendered force; here it moves with velocity
@@ -40,6 +48,7 @@ import math
 import numpy as np
 
 from mdteleop.config import Scenario
+from mdteleop.core.geometry import plane_basis
 from mdteleop.rt.devices import Display, HapticDevice, Vec3, _start_position
 
 CONTACT_FORCE_N = 0.02  # [N] a touch, as the haptic contact metric counts it (sim.metrics)
@@ -52,15 +61,17 @@ class PointerDevice(HapticDevice):
     ``end_requested``), attachable later with :meth:`attach`. ``v_max_m_per_s`` [m/s] the
     handle's fastest motion; ``release_damping_n_s_per_m`` [N s/m] of the released handle
     (stable while ``k dt / b < 2``: up to 10^4 N/m at 1 kHz for 5 N s/m);
-    ``end_after_release_s`` [s] or None.
+    ``end_after_release_s`` [s] or None; ``depth_below_m`` [m] how far under the object's
+    surface the handle may go.
     """
 
     name = "pointer"
     MIN_PERIOD_S = 0.004
     MAX_PERIOD_S = 0.05
+    KEY_HOLD_S = 0.3  # [s] held keys not repeated for this long stop the handle
 
     def __init__(self, sc: Scenario, feed=None, *, v_max_m_per_s: float = 0.5, release_damping_n_s_per_m: float = 5.0,
-                 end_after_release_s: float | None = 0.5) -> None:
+                 end_after_release_s: float | None = 0.5, depth_below_m: float = 0.15) -> None:
         for name, v in (("v_max_m_per_s", v_max_m_per_s), ("release_damping_n_s_per_m", release_damping_n_s_per_m)):
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name}={v} must be finite and > 0")
@@ -70,8 +81,12 @@ class PointerDevice(HapticDevice):
         self.max_force_n = float(sc.world.device_f_max_n)
         self.start_m = np.array(_start_position(sc), dtype=np.float64)
         half = sc.world.device_workspace_m / 2.0
-        self.lo = self.start_m - half
-        self.hi = self.start_m + half
+        n = np.asarray(sc.world.normal, dtype=np.float64)
+        e = plane_basis(*sc.world.normal)
+        self._basis = np.array([e[:3], e[3:], n])  # rows: e1, e2, n (world -> plane coordinates)
+        h_start = float(n @ self.start_m) - sc.world.offset_m  # start height above the surface
+        self.lo = np.array([-half, -half, -(h_start + depth_below_m)])  # relative to the start, plane coordinates
+        self.hi = np.array([half, half, half])
         self.v_max = float(v_max_m_per_s)
         self.b_release = float(release_damping_n_s_per_m)
         self.end_after_release_s = end_after_release_s
@@ -86,6 +101,7 @@ class PointerDevice(HapticDevice):
         self._ramp_v = np.zeros(3)
         self._ramp_to = self.x.copy()
         self._ramp_left = 0  # ticks
+        self._ticks_since_input = 0
         self._started = False
         self._touched = False
         self._free_ticks = 0
@@ -99,17 +115,28 @@ class PointerDevice(HapticDevice):
 
     def read(self) -> tuple[Vec3, Vec3]:
         p = None if self.feed is None else self.feed.pointer
-        if p is None or not p.connected:
+        if not self._started:  # the robot is not following yet: the handle waits at the start
+            if p is not None:
+                self._seq = p.seq
+            self.v[:] = 0.0
+        elif p is None or not p.connected:
             self._release()
         else:
             if p.epoch != self._epoch:  # control (re)gained: start from where the handle is
                 self._epoch = p.epoch
                 self._ramp_left = 0
                 self._seq = p.seq
+            if p.seq != self._seq:
+                self._ticks_since_input = 0
+            else:
+                self._ticks_since_input += 1
             if p.keys:
                 self._ramp_left = 0
                 self._seq = p.seq
-                self._move(np.asarray(p.velocity_m_per_s, dtype=np.float64))
+                if self._ticks_since_input * self.dt_s <= self.KEY_HOLD_S:
+                    self._move(np.asarray(p.velocity_m_per_s, dtype=np.float64))
+                else:
+                    self.v[:] = 0.0
             else:
                 if p.seq != self._seq:
                     self._seq = p.seq
@@ -149,8 +176,13 @@ class PointerDevice(HapticDevice):
 
     # ---- motion
 
+    def _clamped(self, x: np.ndarray) -> np.ndarray:
+        b = self._basis
+        rel = np.clip(b @ (x - self.start_m), self.lo, self.hi)
+        return self.start_m + b.T @ rel
+
     def _clamp(self) -> None:
-        np.clip(self.x, self.lo, self.hi, out=self.x)
+        self.x = self._clamped(self.x)
 
     def _move(self, v: np.ndarray) -> None:
         n = float(np.linalg.norm(v))
@@ -172,7 +204,7 @@ class PointerDevice(HapticDevice):
         self._t_last_in = t_recv_s
         if 0.0 < gap < 0.25:
             self.period_s += 0.2 * (min(max(gap, self.MIN_PERIOD_S), self.MAX_PERIOD_S) - self.period_s)
-        target = np.clip(target, self.lo, self.hi)
+        target = self._clamped(target)
         d = target - self.x
         dist = float(np.linalg.norm(d))
         dur = max(self.period_s, dist / self.v_max, self.dt_s)

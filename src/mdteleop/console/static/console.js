@@ -34,7 +34,7 @@ const mdt = window.mdt = {      // state for people debugging and for the browse
 };
 
 let ws = null, scene = null, plot = null;
-let pendingState = null, drawnVideoSeq = null, pendingBitmap = null, pendingImageHead = null;
+let pendingState = null, drawnVideoSeq = null, imageSeq = 0;
 let forceT = [], forceF = [];
 let lastForceT = -Infinity, plotDirty = false, lastPlotAt = 0, lastStatusAt = 0;
 let audio = null;
@@ -118,17 +118,26 @@ function onImage(buf) {
   const n = new DataView(buf).getUint32(0, true);
   const head = JSON.parse(new TextDecoder().decode(new Uint8Array(buf, 4, n)));
   const blob = new Blob([new Uint8Array(buf, 4 + n)], { type: "image/jpeg" });
-  const tRecv = nowWallMs();
-  createImageBitmap(blob).then((bmp) => {
+  const tRecv = serverNowMs();
+  const my = ++imageSeq;
+  createImageBitmap(blob, { colorSpaceConversion: "none", premultiplyAlpha: "none" }).then((bmp) => {
     send({ type: "ack", img: head.id });
-    if (pendingBitmap) { pendingBitmap.close(); mdt.framesDropped++; }
+    if (my !== imageSeq) { bmp.close(); mdt.framesDropped++; return; }  // a newer frame is on its way
     head.t_page_recv = tRecv;
-    pendingBitmap = bmp; pendingImageHead = head;
+    head.t_decoded = serverNowMs();
+    // drawn at once: the browser shows it with its next frame (waiting for requestAnimationFrame
+    // would add up to one refresh)
+    drawImage(bmp, head);
+    bmp.close();
+    mdt.imageMode = true; mdt.lastImageAt = nowWallMs();
+    recordPaint("image", head.id, serverNowMs(), head.t_capture_wall * 1e3, head.t_op_recv_wall * 1e3, head.frame,
+      { t_send: head.t_send_wall * 1e3, t_page_recv: head.t_page_recv, t_decoded: head.t_decoded });
   }).catch(() => send({ type: "ack", img: head.id }));
 }
 
 function setConfig(cfg) {
   mdt.config = cfg;
+  mdt.state = null;  // a new OP: what the last one said no longer holds
   if (!cfg) return;
   if (scene) scene.setWorld(cfg.world, cfg.start_m);
   drawnVideoSeq = null;
@@ -189,17 +198,8 @@ function frame() {
     if (!DBG.has("nostate")) renderState(st);
   }
   const s = mdt.state;
-  // image frames (a camera at the TOP) replace the drawn scene while they come
-  if (pendingBitmap) {
-    const bmp = pendingBitmap, head = pendingImageHead;
-    pendingBitmap = null;
-    drawImage(bmp, head);
-    bmp.close();
-    mdt.imageMode = true; mdt.lastImageAt = nowWallMs();
-    recordPaint("image", head.id, tPaint, head.t_capture_wall * 1e3, head.t_op_recv_wall * 1e3, head.frame);
-  } else if (mdt.imageMode && nowWallMs() - mdt.lastImageAt > 1500) {
-    mdt.imageMode = false;
-  }
+  // image frames (a camera at the TOP) replace the drawn scene while they come (drawn in onImage)
+  if (mdt.imageMode && nowWallMs() - mdt.lastImageAt > 1500) mdt.imageMode = false;
   $("image").hidden = !mdt.imageMode;
   $("scene").hidden = mdt.imageMode;
   if (s && s.video && s.video.seq !== drawnVideoSeq && scene) {
@@ -207,7 +207,7 @@ function frame() {
     scene.update(s.video);
     if (!mdt.imageMode && s.video.seq > 0 && s.video.t_op_recv_wall) {
       recordPaint("state", s.video.seq, tPaint, s.video.t_capture_wall ? s.video.t_capture_wall * 1e3 : null,
-        s.video.t_op_recv_wall * 1e3, null);
+        s.video.t_op_recv_wall * 1e3, null, { t_send: s.t_send_wall * 1e3, t_page_recv: s.t_page_recv });
     }
   }
   if (scene && !mdt.imageMode && !DBG.has("noscene")) {
@@ -220,11 +220,9 @@ function frame() {
   sound(s);
 }
 
-function recordPaint(kind, id, tPaint, tCap, tRecv, frameNo) {
+function recordPaint(kind, id, tPaint, tCap, tRecv, frameNo, extra) {
   mdt.framesPainted++;
-  const p = { kind, id, frame: frameNo, t_paint: tPaint, t_capture: tCap, t_op_recv: tRecv,
-    t_page_recv: kind === "state" ? mdt.state.t_page_recv : null, t_send: kind === "state" ? mdt.state.t_send_wall * 1e3 : null,
-    t_feed: kind === "state" ? mdt.state.t_feed_wall * 1e3 : null, t_pub: kind === "state" ? mdt.state.t_wall * 1e3 : null };
+  const p = Object.assign({ kind, id, frame: frameNo, t_paint: tPaint, t_capture: tCap, t_op_recv: tRecv }, extra || {});
   mdt.paints.push(p); if (mdt.paints.length > 600) mdt.paints.shift();
   pushLat("console", tPaint - tRecv);
   if (tCap) pushLat("capture", tPaint - tCap);

@@ -38,7 +38,7 @@ def console_cmd(
 
     from mdteleop.console.launch import require_server_library
     from mdteleop.console.local import LocalConsole, Settings, cleanup, free_workdir, serve
-    from mdteleop.console.server import ConsoleAddressError, bind_console, console_url, new_token, parse_console_address
+    from mdteleop.console.server import bind_console, console_url, new_token, parse_console_address
     from mdteleop.rt.cameras import check_camera_spec
     from mdteleop.rt.devices import BackendUnavailable
     from mdteleop.units import parse_quantity
@@ -57,13 +57,10 @@ def console_cmd(
         if camera not in ("sim", "pattern"):
             raise ValueError(f"--camera {camera!r}: the local console offers sim or pattern")
         check_camera_spec(camera)
-        host, port = parse_console_address(listen)
-        lsock = bind_console(host, port, allow_remote=remote)
+        host, port = parse_console_address(listen, "--listen")
+        lsock = bind_console(host, port, allow_remote=remote, flag="--listen", remote_flag="--remote")
     except (ValueError, ImportError, BackendUnavailable) as e:
-        msg = str(e)
-        if isinstance(e, ConsoleAddressError):
-            msg = msg.replace("--console", "--listen").replace("--console-remote", "--remote")
-        _fail(msg)
+        _fail(str(e))
     if out is not None and out.exists() and not out.is_dir():
         _fail(f"--out {str(out)!r} is a file, not a directory")
     workdir, keep = free_workdir(out)

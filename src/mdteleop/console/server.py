@@ -74,7 +74,7 @@ def is_loopback(host: str) -> bool:
         return False
 
 
-def parse_console_address(text: str | None) -> tuple[str, int]:
+def parse_console_address(text: str | None, flag: str = "--console") -> tuple[str, int]:
     """``HOST:PORT``, ``HOST`` or ``:PORT`` (default 127.0.0.1, port 0 = a free one); ``[v6]:PORT``."""
     if text is None or text in ("", "auto"):
         return "127.0.0.1", 0
@@ -83,35 +83,36 @@ def parse_console_address(text: str | None) -> tuple[str, int]:
     if t.startswith("["):
         end = t.find("]")
         if end < 0:
-            raise ConsoleAddressError(f"--console {text!r}: missing ']' in an IPv6 address")
+            raise ConsoleAddressError(f"{flag} {text!r}: missing ']' in an IPv6 address")
         host, rest = t[1:end], t[end + 1:]
         if rest and not rest.startswith(":"):
-            raise ConsoleAddressError(f"--console {text!r}: expected [HOST]:PORT")
+            raise ConsoleAddressError(f"{flag} {text!r}: expected [HOST]:PORT")
         port_s = rest[1:]
     elif t.count(":") == 1:
         host, port_s = t.split(":")
     elif t.count(":") > 1:
-        raise ConsoleAddressError(f"--console {text!r}: write an IPv6 address as [ADDR]:PORT")
+        raise ConsoleAddressError(f"{flag} {text!r}: write an IPv6 address as [ADDR]:PORT")
     host = host or "127.0.0.1"
     port = 0
     if port_s:
         if not port_s.isdigit() or not 0 <= int(port_s) <= 65535:
-            raise ConsoleAddressError(f"--console {text!r}: port {port_s!r} is not a number in 0..65535")
+            raise ConsoleAddressError(f"{flag} {text!r}: port {port_s!r} is not a number in 0..65535")
         port = int(port_s)
     if not host.replace(".", "").replace("-", "").replace(":", "").isalnum():
-        raise ConsoleAddressError(f"--console {text!r}: {host!r} is not a host name or address")
+        raise ConsoleAddressError(f"{flag} {text!r}: {host!r} is not a host name or address")
     return host, port
 
 
-def bind_console(host: str, port: int, *, allow_remote: bool = False) -> socket.socket:
+def bind_console(host: str, port: int, *, allow_remote: bool = False, flag: str = "--console",
+                 remote_flag: str = "--console-remote") -> socket.socket:
     """A listening TCP socket for the console (``ConsoleAddressError`` with one line on failure)."""
     if not is_loopback(host) and not allow_remote:
-        raise ConsoleAddressError(f"--console {host}:{port} is not a loopback address: anyone who can reach it and "
-                                  "has the URL's token can drive the OP; add --console-remote to allow it")
+        raise ConsoleAddressError(f"{flag} {host}:{port} is not a loopback address: anyone who can reach it and "
+                                  f"has the URL's token can drive the OP; add {remote_flag} to allow it")
     try:
         infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM, flags=socket.AI_PASSIVE)
     except socket.gaierror as e:
-        raise ConsoleAddressError(f"--console {host}:{port}: cannot resolve {host!r} ({e.strerror})") from None
+        raise ConsoleAddressError(f"{flag} {host}:{port}: cannot resolve {host!r} ({e.strerror})") from None
     fam, _, _, _, addr = infos[0]
     s = socket.socket(fam, socket.SOCK_STREAM)
     try:
@@ -121,7 +122,7 @@ def bind_console(host: str, port: int, *, allow_remote: bool = False) -> socket.
     except OSError as e:
         s.close()
         why = "port in use" if e.errno == 98 else (e.strerror or str(e))
-        raise ConsoleAddressError(f"--console {host}:{port}: cannot listen ({why})") from None
+        raise ConsoleAddressError(f"{flag} {host}:{port}: cannot listen ({why})") from None
     s.set_inheritable(True)
     return s
 
@@ -379,7 +380,8 @@ class ConsoleServer:
         if not self._origin_ok(request):
             self.http_refused["origin"] += 1
             return web.Response(status=403, text="forbidden: foreign Origin\n")
-        ws = web.WebSocketResponse(max_msg_size=MAX_PAGE_MESSAGE, heartbeat=5.0, compress=False)
+        # frames up to 64 kB are read and then dropped as too big (counted); larger ones close the socket
+        ws = web.WebSocketResponse(max_msg_size=1 << 16, heartbeat=5.0, compress=False)
         await ws.prepare(request)
         c = Client(ws, self._next_cid)
         self._next_cid += 1
@@ -759,9 +761,9 @@ class ConsoleServer:
     # ---- lifetime
 
     async def start(self) -> None:
-        self._runner = web.AppRunner(self.app, access_log=None, handle_signals=False)
+        self._runner = web.AppRunner(self.app, access_log=None, handle_signals=False, shutdown_timeout=1.0)
         await self._runner.setup()
-        site = web.SockSite(self._runner, self.sock, shutdown_timeout=1.0)
+        site = web.SockSite(self._runner, self.sock)
         await site.start()
         self._hb_task = asyncio.ensure_future(self._heartbeat())
 

@@ -125,7 +125,6 @@ class PointerDevice(HapticDevice):
             if p.epoch != self._epoch:  # control (re)gained: start from where the handle is
                 self._epoch = p.epoch
                 self._ramp_left = 0
-                self._seq = p.seq
             if p.seq != self._seq:
                 self._ticks_since_input = 0
             else:

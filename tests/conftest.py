@@ -21,7 +21,8 @@ settings.load_profile("ci" if os.environ.get("CI") else "mdteleop")
 # beyond that a wall-clock test is retried once (pytest-rerunfailures) before it fails.
 # A deterministic failure fails twice; simulator and core tests are never retried.
 WALLCLOCK_DIRS = {"e2e", "rt"}
-WALLCLOCK_FILES = {"test_integration.py", "test_relay.py", "test_udp.py", "test_net_cli.py", "test_mcaplog_runtime.py"}
+WALLCLOCK_FILES = {"test_integration.py", "test_relay.py", "test_udp.py", "test_net_cli.py", "test_mcaplog_runtime.py",
+                   "test_browser.py", "test_browser_camera.py"}
 
 
 def pytest_collection_modifyitems(config, items):

@@ -392,6 +392,7 @@ class ConsoleServer:
         try:
             await self._send_json(c, self._hello(c))
             if self.intro and c.controller and self.controller is not None:
+                self.intro = False  # once per run: a reloaded tab goes straight to the console
                 self.show_view(c, INTRO_VIEW)
             self._update_control()
             c.wake.set()
@@ -588,8 +589,6 @@ class ConsoleServer:
                 c.controller = True
                 self._update_control()
                 self._broadcast_roles()
-                if self.intro and self.controller is not None and c.cid not in self.views:
-                    pass
             return
         if kind == "response":
             view = self.views.get(c.cid)
@@ -674,7 +673,11 @@ class ConsoleServer:
         sock.setblocking(False)
         self.feed_sock = sock
         self.result = None
+        self.state = None  # nothing the last OP said holds for the next one
+        self.feed_info = None
+        self.image = self.image_info = None
         self.assembler = F.ImageAssembler()
+        self.broadcast({"type": "config", "config": None})
         self._control_sent = None
         asyncio.get_running_loop().add_reader(sock.fileno(), self._on_feed)
         self._update_control()

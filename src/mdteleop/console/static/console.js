@@ -5,7 +5,6 @@
 import { RemoteScene } from "./scene.js";
 
 const $ = (id) => document.getElementById(id);
-const DBG = new Set((new URLSearchParams(location.search).get("debug") || "").split(","));
 const shown = new Map();  // what each element shows: the DOM is touched only on a change (a repaint costs)
 function setText(id, text) {
   const k = id + ":t";
@@ -138,7 +137,8 @@ function onImage(buf) {
 function setConfig(cfg) {
   mdt.config = cfg;
   mdt.state = null;  // a new OP: what the last one said no longer holds
-  if (!cfg) return;
+  pendingState = null;
+  if (!cfg) { setText("trialstate", "starting the next trial…"); return; }
   if (scene) scene.setWorld(cfg.world, cfg.start_m);
   drawnVideoSeq = null;
   const mb = $("method");
@@ -195,7 +195,7 @@ function frame() {
   const st = pendingState;
   if (st) {
     pendingState = null;
-    if (!DBG.has("nostate")) renderState(st);
+    renderState(st);
   }
   const s = mdt.state;
   // image frames (a camera at the TOP) replace the drawn scene while they come (drawn in onImage)
@@ -210,12 +210,13 @@ function frame() {
         s.video.t_op_recv_wall * 1e3, null, { t_send: s.t_send_wall * 1e3, t_page_recv: s.t_page_recv });
     }
   }
-  if (scene && !mdt.imageMode && !DBG.has("noscene")) {
+  if (scene && !mdt.imageMode) {
     const ms = scene.render();
+    mdt.sceneContact = scene.contact;
     if (ms) { mdt.renderMs.push(ms); if (mdt.renderMs.length > 120) mdt.renderMs.shift(); }
   }
   const tNow = performance.now();
-  if (plotDirty && !DBG.has("noplot") && tNow - lastPlotAt >= PLOT_EVERY_MS) { drawPlot(); plotDirty = false; lastPlotAt = tNow; }
+  if (plotDirty && tNow - lastPlotAt >= PLOT_EVERY_MS) { drawPlot(); plotDirty = false; lastPlotAt = tNow; }
   adaptResolution(tNow);
   sound(s);
 }

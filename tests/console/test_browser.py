@@ -1,0 +1,225 @@
+"""The console in a real Chromium (Playwright): what a person at the page sees and does.
+
+These tests need a Chromium (Debian's ``chromium``; ``.ci/run`` installs it). Without one
+they are skipped, except under ``CI=true`` where a missing browser fails the run.
+Screenshots are kept in ``test-artifacts/`` (``MDTELEOP_ARTIFACTS`` overrides).
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import socket
+import subprocess
+import sys
+import time
+import urllib.error
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mdteleop.console.browser import find_chromium, launch
+
+CLI = [sys.executable, "-m", "mdteleop.cli.main"]
+ARTIFACTS = Path(os.environ.get("MDTELEOP_ARTIFACTS", "test-artifacts"))
+VIEWPORT = {"width": 1280, "height": 800}
+
+
+@pytest.fixture(scope="module")
+def browser():
+    exe = find_chromium()
+    if exe is None:
+        if os.environ.get("CI", "").lower() in ("1", "true", "yes"):
+            pytest.fail("no Chromium for the browser tests (apt-get install chromium)")
+        pytest.skip("no Chromium (apt-get install chromium)")
+    sync_api = pytest.importorskip("playwright.sync_api")
+    with sync_api.sync_playwright() as p:
+        b = launch(p, exe)
+        yield b
+        b.close()
+
+
+def _wait_line(path: Path, pattern: str, proc: subprocess.Popen, timeout_s: float = 120.0) -> re.Match:
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        m = re.search(pattern, path.read_text(errors="replace") if path.exists() else "")
+        if m:
+            return m
+        if proc.poll() is not None:
+            raise AssertionError(f"exited ({proc.returncode}) before {pattern!r}: {path.read_text(errors='replace')}")
+        time.sleep(0.05)
+    raise AssertionError(f"no {pattern!r} within {timeout_s} s")
+
+
+def _stop(*procs):
+    for p in procs:
+        if p.poll() is None:
+            p.terminate()
+    for p in procs:
+        try:
+            p.wait(15)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait()
+
+
+@pytest.fixture(scope="module")
+def local_console(tmp_path_factory, compiled_stations):
+    """``mdteleop console`` (OP with the pointer, TOP, relay at 200 ms), for the module."""
+    tmp = tmp_path_factory.mktemp("console")
+    out = tmp / "out.txt"
+    proc = subprocess.Popen(CLI + ["console", "--out", str(tmp / "trials")], stdout=open(out, "w"),
+                            stderr=open(tmp / "err.txt", "w"), stdin=subprocess.DEVNULL)
+    try:
+        url = _wait_line(out, r"console: (http\S+)", proc).group(1)
+        yield url
+    finally:
+        _stop(proc)
+
+
+def _page(browser, url):
+    ctx = browser.new_context(viewport=VIEWPORT, bypass_csp=True)  # the harness evaluates code; the page's CSP stays on
+    pg = ctx.new_page()
+    pg.goto(url)
+    pg.wait_for_function("window.mdt && mdt.connected && mdt.role !== 'none'", timeout=30000)
+    return pg
+
+
+def _wait_running(pg, timeout_s=90):
+    pg.wait_for_function("mdt.state && mdt.state.phase === 'running' && mdt.state.top === 'running'",
+                         timeout=timeout_s * 1000)
+
+
+def _shot(pg, name: str) -> np.ndarray:
+    from PIL import Image
+
+    ARTIFACTS.mkdir(parents=True, exist_ok=True)
+    path = ARTIFACTS / name
+    pg.screenshot(path=str(path))
+    return np.asarray(Image.open(path).convert("RGB"))
+
+
+def test_page_needs_its_token_and_own_origin_and_shows_the_intro(browser, local_console):
+    pg = _page(browser, local_console)
+    try:
+        assert pg.evaluate("mdt.role") == "controller" and pg.evaluate("mdt.mode") == "local"
+        pg.wait_for_selector("#view:not([hidden])", timeout=10000)  # instructions for a new user
+        assert "MMT" in pg.inner_text("#viewtitle")
+        pg.click("#viewsubmit")
+        pg.wait_for_selector("#view", state="hidden", timeout=10000)
+        assert pg.evaluate("mdt.view") is None
+        base, token = local_console.split("/?token=")
+        for url in (base + "/", base + "/?token=wrong", base + "/static/console.js"):
+            with pytest.raises(urllib.error.HTTPError) as e:
+                urllib.request.urlopen(url, timeout=10)
+            assert e.value.code == 403
+        host, port = base.removeprefix("http://").split(":")
+        for origin in ("http://evil.example", base):
+            s = socket.create_connection((host, int(port)), timeout=10)
+            s.sendall((f"GET /ws?token={token} HTTP/1.1\r\nHost: {host}:{port}\r\nUpgrade: websocket\r\n"
+                       f"Connection: Upgrade\r\nSec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 13\r\n"
+                       f"Origin: {origin}\r\n\r\n").encode())
+            status = s.recv(200).split(b"\r\n")[0]
+            s.close()
+            assert (b"403" in status) == (origin != base), status
+        assert pg.evaluate("mdt.role") == "controller"  # the other connection only viewed
+    finally:
+        pg.context.close()
+
+
+def test_drag_lowers_the_master_until_contact_and_the_delayed_scene_shows_it(browser, local_console):
+    pg = _page(browser, local_console)
+    try:
+        _wait_running(pg)
+        box = pg.locator("#video").bounding_box()
+        x, y = box["x"] + box["width"] / 2, box["y"] + box["height"] * 0.4
+        pg.mouse.move(x, y)
+        pg.mouse.down()
+        for i in range(1, 200):  # 3 px steps: about 1 mm each at this zoom
+            pg.mouse.move(x, y + 3 * i)
+            time.sleep(0.02)
+            if pg.evaluate("mdt.state && mdt.state.fn > 0.5"):
+                break
+        assert pg.evaluate("mdt.state.fn") > 0.5  # the OP renders the contact force
+        assert float(pg.get_attribute("#forcebar", "data-force")) > 0.5
+        assert pg.evaluate("parseFloat(document.getElementById('forcefill').style.height)") > 3.0
+        # the video lags by the round trip: the scene shows the touch after the force
+        pg.wait_for_function("mdt.state.video.contact && mdt.sceneContact", timeout=10000)
+        img = _shot(pg, "console-contact.png")
+        pg.mouse.up()
+        video = img[60:560, 10:990]
+        assert video.std() > 12 and len(np.unique(video.reshape(-1, 3)[::97], axis=0)) > 50  # a drawn scene, not blank
+        assert pg.evaluate("mdt.state.top") == "running"
+        pg.click("#newtrial")
+    finally:
+        pg.context.close()
+
+
+def _press(pg, stop_n=0.3):
+    pg.keyboard.down("ArrowDown")
+    pg.wait_for_function(f"mdt.state && mdt.state.fn > {stop_n}", timeout=30000, polling=5)
+    pg.keyboard.up("ArrowDown")
+    time.sleep(0.8)
+    pg.keyboard.down("ArrowUp")
+    time.sleep(1.0)
+    pg.keyboard.up("ArrowUp")
+
+
+def test_switching_mmt_to_mdt_starts_a_new_trial_and_lists_both(browser, local_console):
+    pg = _page(browser, local_console)
+    try:
+        rows = {}
+        for method in ("mmt", "mdt"):
+            pg.click(f"#seg-method button[data-method={method}]")
+            pg.wait_for_function(f"mdt.config && mdt.config.method === '{method}' && mdt.local.settings.method === '{method}'",
+                                 timeout=60000)
+            _wait_running(pg)
+            n = pg.evaluate("mdt.local.trials.length")
+            time.sleep(0.3)
+            _press(pg)
+            pg.wait_for_function(f"mdt.local.trials.length > {n}", timeout=30000)
+            rows[method] = pg.evaluate("mdt.local.trials[mdt.local.trials.length - 1]")
+        frame = 1 / 30
+        mmt, mdt = rows["mmt"], rows["mdt"]
+        assert mmt["method"] == "mmt" and mdt["method"] == "mdt" and mdt["n"] > mmt["n"]
+        assert mmt["completed"] and mdt["completed"]
+        td = mmt["delay_ms"] / 1e3
+        assert td - 0.02 <= mmt["metrics"]["asynchrony_s"] <= td + frame + 0.03  # felt about Td before seen
+        want = -(0.05 + 0.005)  # MDT: -(Δt + margin), the default compensation
+        assert want - 0.03 <= mdt["metrics"]["asynchrony_s"] <= want + frame + 0.03
+        table = pg.inner_text("#trials tbody")
+        assert "MMT" in table and "MDT" in table
+        _shot(pg, "console-trials.png")
+    finally:
+        pg.context.close()
+
+
+def test_closing_the_tab_mid_trial_keeps_the_loop_and_zeroes_the_pointer_force(browser, local_console):
+    ctl = _page(browser, local_console)
+    viewer = _page(browser, local_console)
+    try:
+        assert ctl.evaluate("mdt.role") == "controller" and viewer.evaluate("mdt.role") == "viewer"
+        _wait_running(ctl)
+        ctl.keyboard.down("ArrowDown")
+        ctl.wait_for_function("mdt.state && mdt.state.fn > 1.0", timeout=30000, polling=5)
+        ctl.keyboard.up("ArrowDown")
+        viewer.wait_for_function("mdt.state && mdt.state.fn > 1.0", timeout=5000)
+        viewer.evaluate("""() => { window.__cfg = mdt.config; window.__s = [];
+            setInterval(() => { if (mdt.state && mdt.config === window.__cfg)
+                window.__s.push([mdt.state.t_wall, mdt.state.loop.ticks, mdt.state.fn, mdt.state.loop.missed]); }, 20); }""")
+        time.sleep(0.3)
+        t_close = time.time()
+        ctl.context.close()  # mid-trial, pressing on the object
+        viewer.wait_for_function("mdt.state && mdt.state.fn < 0.02", timeout=3000)
+        time.sleep(1.5)
+        samples = np.array(viewer.evaluate("window.__s"))
+        after = samples[samples[:, 0] > t_close]
+        assert len(after) > 5 and after[-1, 2] < 0.02 and samples[0, 2] > 1.0  # the force went to zero
+        rate = (samples[-1, 1] - samples[0, 1]) / (samples[-1, 0] - samples[0, 0])
+        assert 900 <= rate <= 1010, rate  # the loop kept its 1 kHz through the close
+        assert samples[-1, 3] - samples[0, 3] < 0.05 * (samples[-1, 1] - samples[0, 1])  # few missed ticks
+        viewer.wait_for_function("document.getElementById('takecontrol').hidden === false", timeout=5000)
+    finally:
+        viewer.context.close()

@@ -1,0 +1,70 @@
+"""The console with image frames: a pattern camera at the TOP, 150 ms backward delay, in Chromium.
+
+Its own module so that the local console of ``test_browser.py`` (three more real-time
+processes) is stopped before it runs.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import time
+
+import numpy as np
+
+from .test_browser import (
+    CLI,
+    _page,
+    _shot,
+    _stop,
+    _wait_line,
+    browser,  # noqa: F401 - the module-scoped fixture
+)
+
+
+def test_pattern_camera_frames_lag_capture_by_the_backward_delay_and_no_more(browser, tmp_path, compiled_stations):  # noqa: F811
+    # The three stations run at normal priority here: on a two-core machine three SCHED_FIFO loops
+    # busy-waiting before each deadline take the cores from the browser, and this test measures
+    # the display path (the loops' own timing is measured by test_browser.py and bench_console.py).
+    from mdteleop.net.protocol import keygen
+    from mdteleop.rt.cameras import decode_pattern
+
+    key = str(keygen(tmp_path / "k.key"))
+    logs = {n: tmp_path / f"{n}.err" for n in ("top", "relay", "op")}
+    top = subprocess.Popen(CLI + ["top", "--listen", "127.0.0.1:0", "--key", key, "--camera", "pattern", "--duration", "120s",
+                                 "--no-realtime"],
+                           stderr=open(logs["top"], "w"), stdin=subprocess.DEVNULL)
+    procs = [top]
+    try:
+        tport = _wait_line(logs["top"], r"listening on 127\.0\.0\.1:(\d+)", top).group(1)
+        relay = subprocess.Popen(CLI + ["relay", "--listen", "127.0.0.1:0", "--to", f"127.0.0.1:{tport}",
+                                        "--delay-backward", "150ms", "--no-realtime"],
+                                 stderr=open(logs["relay"], "w"), stdin=subprocess.DEVNULL)
+        procs.append(relay)
+        rport = _wait_line(logs["relay"], r"relay 127\.0\.0\.1:(\d+) <->", relay).group(1)
+        op = subprocess.Popen(CLI + ["op", "--connect", f"127.0.0.1:{rport}", "--key", key, "--console", "--device", "pointer",
+                                     "--duration", "60s", "--quiet", "--no-realtime"],
+                              stderr=open(logs["op"], "w"), stdin=subprocess.DEVNULL)
+        procs.append(op)
+        url = _wait_line(logs["op"], r"console: (http\S+)", op).group(1)
+        pg = _page(browser, url)
+        pg.wait_for_function("mdt.imageMode && mdt.framesPainted > 30", timeout=60000)
+        time.sleep(5.0)
+        got = pg.evaluate("""() => {
+            const r = mdt.imageRect, c = document.getElementById('image');
+            const px = c.getContext('2d').getImageData(r.x, r.y, r.w, Math.ceil(40 * r.scale)).data;
+            return {paints: mdt.paints.filter(p => p.kind === 'image'), rect: r, px: Array.from(px)};
+        }""")
+        paints = [p for p in got["paints"] if p["t_paint"] > got["paints"][-1]["t_paint"] - 5000]
+        lag = np.array([p["t_paint"] - p["t_capture"] for p in paints])
+        fps = 30.0
+        assert len(paints) > 0.5 * 5 * fps  # most frames shown (a late page drops, never queues)
+        assert np.percentile(lag, 95) <= 150 + 1000 / fps + 30, (np.percentile(lag, [50, 95]), lag.max())
+        assert np.percentile(lag, 5) >= 150  # and never earlier than the network allows
+        r = got["rect"]
+        rgb = np.array(got["px"], dtype=np.uint8).reshape(-1, r["w"], 4)[..., :3]
+        shown = decode_pattern(rgb, width=r["width"])
+        assert shown is not None and shown[0] == paints[-1]["frame"]  # what is on screen is the frame last painted
+        _shot(pg, "console-pattern.png")
+        pg.context.close()
+    finally:
+        _stop(*reversed(procs))

@@ -420,8 +420,9 @@ function setupInput() {
     sendTarget([t[0], t[1] + dy, t[2]]);
   }, { passive: false });
   window.addEventListener("keydown", (e) => {
-    if (!(e.key in KEYMAP) || !canDrive() || e.target.tagName === "SELECT" || e.target.tagName === "INPUT") return;
-    e.preventDefault();
+    if (!(e.key in KEYMAP) || e.target.tagName === "SELECT" || e.target.tagName === "INPUT") return;
+    e.preventDefault();  // the page never scrolls: arrow keys are the master's
+    if (!canDrive()) return;
     if (!keys.has(e.key)) { keys.add(e.key); sendKeys(); }
   });
   window.addEventListener("keyup", (e) => {

@@ -1,0 +1,164 @@
+"""Benchmark of the operator console's cost to the haptic loop and of its display latency.
+
+Runs, through ``mdteleop relay`` (200 ms round trip), ``mdteleop top`` and ``mdteleop op``
+with the simulated operator doing Experiment B's liver task (three areas, about 7 s), each
+condition ``--runs`` times:
+
+* ``none``: the OP without a console;
+* ``console``: ``op --console``, no browser connected;
+* ``browser``: ``op --console`` with a headless Chromium drawing the page (the 3D scene
+  from state frames, the force bar and plot).
+
+Prints per condition the OP loop's period jitter p99, missed ticks, step cost p50/p99 and
+longest gap (from ``op --json``, median over the runs), and for ``browser`` the console's
+added display latency (OP receive -> draw, p50/p95 over every frame drawn after the first
+second) and the CPU share of the console process (utime + stime over the run's wall time).
+Target: jitter p99 and missed ticks with a browser within 20 % of ``console``; latency p95 at
+most one refresh + 10 ms (26.7 ms at 60 Hz).
+
+    python benchmarks/bench_console.py [--runs 3]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import re
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+CLI = [sys.executable, "-m", "mdteleop.cli.main"]
+SCENARIO = ["--task", "liver", "--stiffness", "1N/cm,5N/cm,25N/cm", "--k-init", "5N/cm"]
+TICK_S = os.sysconf("SC_CLK_TCK")
+
+
+def _wait(path: Path, pattern: str, proc, timeout_s=120.0) -> re.Match:
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        m = re.search(pattern, path.read_text(errors="replace") if path.exists() else "")
+        if m:
+            return m
+        if proc.poll() is not None:
+            raise SystemExit(f"exited early: {path.read_text(errors='replace')}")
+        time.sleep(0.05)
+    raise SystemExit(f"no {pattern!r} in {path}")
+
+
+def _cpu_s(pid: int) -> float | None:
+    try:
+        f = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(f[11]) + int(f[12])) / TICK_S
+    except (OSError, IndexError, ValueError):
+        return None
+
+
+def _console_pid(op_pid: int) -> int | None:
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                if f"PPid:\t{op_pid}\n" in (d / "status").read_text() and b"mdteleop.console.server" in (d / "cmdline").read_bytes():
+                    return int(d.name)
+            except OSError:
+                continue
+    return None
+
+
+def run_op(tmp: Path, key: str, port: int, cond: str, i: int, browser) -> dict:
+    js = tmp / f"{cond}-{i}.json"
+    err = tmp / f"{cond}-{i}.err"
+    args = ["op", "--connect", f"127.0.0.1:{port}", "--key", key, "--json", str(js), "--quiet", *SCENARIO]
+    if cond != "none":
+        args.append("--console")
+    op = subprocess.Popen(CLI + args, stderr=open(err, "w"), stdin=subprocess.DEVNULL)
+    out = {"cond": cond}
+    page = None
+    cpu0 = t0 = cpid = None
+    if cond != "none":
+        url = _wait(err, r"console: (http\S+)", op).group(1)
+        if browser is not None:
+            page = browser.new_page(viewport={"width": 1280, "height": 800}, bypass_csp=True)
+            page.goto(url)
+    last = None
+    while op.poll() is None:
+        if cond != "none":
+            if cpid is None:
+                cpid = _console_pid(op.pid)
+                if cpid is not None:
+                    cpu0, t0 = _cpu_s(cpid), time.monotonic()
+            elif _cpu_s(cpid) is not None:
+                last = (_cpu_s(cpid), time.monotonic())
+        if page is not None:
+            try:
+                out["paints"] = page.evaluate("mdt.paints.slice()")
+            except Exception:  # noqa: BLE001 - the page may be closing with the OP
+                pass
+        time.sleep(0.5)
+    if page is not None:
+        page.close()
+    if cpid is not None and last is not None and cpu0 is not None:
+        out["console_cpu"] = (last[0] - cpu0) / (last[1] - t0)
+    loop = json.loads(js.read_text())["runtime"]["loop"]
+    out.update({k: loop[k] for k in ("jitter_p99_us", "missed", "ticks", "cost_p50_us", "cost_p99_us", "gap_max_ms")})
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--runs", type=int, default=3)
+    a = ap.parse_args()
+    from playwright.sync_api import sync_playwright
+
+    from mdteleop.console.browser import launch
+    from mdteleop.net.protocol import keygen
+
+    tmp = Path(tempfile.mkdtemp(prefix="bench-console-"))
+    key = str(keygen(tmp / "k.key"))
+    top = subprocess.Popen(CLI + ["top", "--listen", "127.0.0.1:0", "--key", key, *SCENARIO], stderr=open(tmp / "top.err", "w"))
+    tport = _wait(tmp / "top.err", r"listening on 127\.0\.0\.1:(\d+)", top).group(1)
+    relay = subprocess.Popen(CLI + ["relay", "--listen", "127.0.0.1:0", "--to", f"127.0.0.1:{tport}", "--delay", "200ms"],
+                             stderr=open(tmp / "relay.err", "w"))
+    rport = int(_wait(tmp / "relay.err", r"relay 127\.0\.0\.1:(\d+) <->", relay).group(1))
+    results = []
+    try:
+        with sync_playwright() as p:
+            b = launch(p)
+            for i in range(a.runs):
+                for cond in ("none", "console", "browser"):
+                    r = run_op(tmp, key, rport, cond, i, b if cond == "browser" else None)
+                    results.append(r)
+                    print(f"{cond:8s} run {i}: jitter p99 {r['jitter_p99_us']:.1f} us, missed {r['missed']}, cost p50 "
+                          f"{r['cost_p50_us']:.1f} p99 {r['cost_p99_us']:.1f} us, gap {r['gap_max_ms']:.1f} ms"
+                          + (f", console CPU {100 * r['console_cpu']:.1f} %" if "console_cpu" in r else ""), flush=True)
+            b.close()
+    finally:
+        for pr in (relay, top):
+            pr.terminate()
+            pr.wait()
+    print("\ncondition  jitter p99 [us]  missed  cost p50/p99 [us]  gap max [ms]  console CPU")
+    for cond in ("none", "console", "browser"):
+        rs = [r for r in results if r["cond"] == cond]
+        med = {k: statistics.median(r[k] for r in rs) for k in ("jitter_p99_us", "missed", "cost_p50_us", "cost_p99_us", "gap_max_ms")}
+        cpu = [r["console_cpu"] for r in rs if "console_cpu" in r]
+        print(f"{cond:9s}  {med['jitter_p99_us']:15.1f}  {med['missed']:6.0f}  {med['cost_p50_us']:7.1f}/{med['cost_p99_us']:<9.1f}"
+              f"  {med['gap_max_ms']:12.1f}  {'%.1f %%' % (100 * statistics.median(cpu)) if cpu else '-'}")
+    lat = []
+    for r in results:
+        ps = [q for q in r.get("paints", []) if q.get("t_op_recv")]
+        if ps:
+            t_first = ps[0]["t_paint"]
+            lat += [q["t_paint"] - q["t_op_recv"] for q in ps if q["t_paint"] > t_first + 1000]
+    if lat:
+        lat = np.array(lat)
+        print(f"\nconsole added display latency (OP receive -> draw), {len(lat)} frames: p50 {np.median(lat):.1f} ms, "
+              f"p95 {np.percentile(lat, 95):.1f} ms (target <= 26.7 ms)")
+
+
+if __name__ == "__main__":
+    main()

@@ -38,8 +38,11 @@ def pair(**kw) -> tuple[P.Sealer, P.Opener]:
 
 
 BODIES = [
-    P.Handshake("mdt", 1000.0, 1000.0, 30.0, 0.03, 8.0, bytes(range(16))),
-    P.HandshakeAck("mmt", 4000.0, 1000.0, 25.0, 0.0, 3.3, b"\x01" * 16, software="other 9", echo=b"\x02" * 16),
+    P.Handshake(1000.0, bytes(range(16)), P.pack_session({"op": {"method": "mdt", "limit_m": 0.03}})),
+    P.Handshake(4000.0, bytes(range(16))),  # no session proposed
+    P.HandshakeAck(4000.0, b"\x01" * 16, b"\x02" * 16, b"\x05" * 32, b'{"f_max_n": 40}', software="other 9"),
+    P.PathChallenge(b"\x06" * 16),
+    P.PathResponse(b"\x07" * 16),
     P.Reject(b"\x03" * 16, P.REASON_METHOD, "method mismatch: peer mmt, local mdt"),
     P.Confirm(b"\x04" * 16),
     P.Heartbeat(1.25, 0.5, 0.001),
@@ -198,7 +201,26 @@ def test_replay_and_window():
     with pytest.raises(P.DecodeError, match="outside the replay window") as e:
         o.open(dgrams[4])  # 1046 behind the newest: too old although never seen
     assert e.value.reason == "replay"
+    with pytest.raises(P.DecodeError, match="1024 behind the newest") as e:
+        o.open(dgrams[1050 - P.REPLAY_WINDOW])  # exactly one window behind: the first refused
+    assert e.value.reason == "replay"
     o.open(dgrams[1050 - P.REPLAY_WINDOW + 1])  # the oldest still tracked counter
+
+
+@pytest.mark.parametrize("size", [64, 100, P.REPLAY_WINDOW])
+def test_replay_window_edge_is_exactly_size_behind(size):
+    """A counter ``size`` behind the newest is refused, ``size - 1`` behind still accepted once,
+    whatever was accepted before; accepted counters stay refused as replays across the edge."""
+    w = P.ReplayWindow(size)
+    w.commit(1000)
+    assert w.check(1000 - size) is not None and "outside the replay window" in w.check(1000 - size)
+    assert w.check(1000 - size - 1) is not None
+    assert w.check(1000 - size + 1) is None
+    w.commit(1000 - size + 1)
+    assert "already received" in w.check(1000 - size + 1)
+    w.commit(1001)  # the window slides by one: the counter just committed falls out of it
+    assert "outside the replay window" in w.check(1000 - size + 1)
+    assert w.check(1001 - size + 1) is None and "already received" in w.check(1000)
 
 
 def test_forged_high_counter_does_not_advance_the_window():
@@ -230,8 +252,8 @@ def test_wrong_key_role_version_size():
     with pytest.raises(P.DecodeError):
         P.Opener(KEY, "op").open(bytes(d))
     d = bytearray(s.seal_body(P.Heartbeat(0.0)))
-    d[2] = 2
-    with pytest.raises(P.DecodeError, match="version 2") as e:
+    d[2] = 1  # the previous protocol version
+    with pytest.raises(P.DecodeError, match="version 1 is not supported \\(this build speaks 2\\)") as e:
         o.open(bytes(d))
     assert e.value.reason == "version"
     with pytest.raises(P.DecodeError) as e:

@@ -6,9 +6,11 @@ socket is opened. ``op`` and ``top`` take the scenario flags and ``--config`` TO
 ``simulate`` (the network flags excepted: the real network, or ``relay``, sets the delay),
 so a networked run and a simulated run of one scenario compare metric by metric.
 
-Exit status of ``op``: 0 the trial ran to its end; 1 no connection / the TOP never armed;
-2 bad input or the TOP refused the configuration; 128 + signal number when interrupted.
-``top`` exits 0 when asked to stop (SIGTERM, SIGINT, ``--duration``, ``--once``).
+Exit status of ``op``: 0 the trial ran to its end and is valid; 1 no connection / the TOP
+never armed; 2 bad input or the TOP refused the configuration; 3 the trial started but is
+invalid (``runtime.invalid_reason``: the TOP safe-stopped or was lost, the operator did not
+finish); 128 + signal number when interrupted. ``top`` and ``relay`` exit 0 when asked to
+stop (SIGTERM, SIGINT, ``--duration``, ``--once``), also during start-up.
 """
 
 from __future__ import annotations
@@ -22,6 +24,8 @@ from typing import Any, Optional
 import typer
 
 SCENARIO_HELP = "Same meaning as for 'simulate'."
+PIN_HELP = ("Same meaning as for 'simulate'; given to top, it pins the sessions: an OP proposing another value is "
+            "refused.")
 
 
 class _Bad(Exception):
@@ -44,20 +48,38 @@ def _quantity(value: str | None, dim: str, flag: str) -> float | None:
         raise _Bad(str(e)) from None
 
 
-def _positive(value: str | None, dim: str, flag: str, *, allow_zero: bool = False) -> float | None:
+def _positive(value: str | None, dim: str, flag: str, *, allow_zero: bool = False, most: float | None = None,
+              unit: str = "") -> float | None:
     v = _quantity(value, dim, flag)
     if v is not None and not (v > 0 or (allow_zero and v == 0)):
         raise _Bad(f"{flag}: {value!r} must be {'>= 0' if allow_zero else '> 0'}")
+    if v is not None and most is not None and v > most:
+        raise _Bad(f"{flag}: {value!r} exceeds the bound {most:g} {unit}".rstrip())
     return v
 
 
-def _scenario(config: Path | None, flags: dict[str, Any]):
-    from mdteleop.cli.main import UsageError, scenario_from_flags
+# bounds of the flags that size something or wait for something (documented in docs/runtime.md)
+MAX_DELAY_BOUND_S = 10.0  # --max-delay: the scenario's delay bound; the master history is rate x this
+CONNECT_TIMEOUT_BOUND_S = 3600.0
+ARM_WINDOW_BOUND_S = 10.0
+RUNTIME_RATES_HZ = (1000.0, 4000.0)  # the rates the real-time loop is built and measured for
+
+
+def _scenario(config: Path | None, flags: dict[str, Any], *, given: bool = False):
+    from mdteleop.cli.main import UsageError, scenario_and_given
 
     try:
-        return scenario_from_flags(config, **flags)
+        sc, data = scenario_and_given(config, **flags)
     except UsageError as e:
         raise _Bad(str(e)) from None
+    if sc.world.scene != "measured":
+        raise _Bad(f"world.scene {sc.world.scene!r}: a scene that reports its stiffness (the paper's Experiment A) "
+                   "exists in 'simulate' only; the networked TOP measures the stiffness (scene 'measured')")
+    if not any(abs(sc.rate_hz - r) < 1e-9 for r in RUNTIME_RATES_HZ):
+        src = f"--rate {flags['rate']}" if flags.get("rate") is not None else "rate_hz"
+        raise _Bad(f"{src}: {sc.rate_hz:g} Hz is not a rate of the real-time runtime (use 1000 or 4000 Hz; "
+                   "'simulate' takes others)")
+    return (sc, data) if given else sc
 
 
 def _key(path: Path | None) -> bytes:
@@ -71,15 +93,18 @@ def _key(path: Path | None) -> bytes:
         raise _Bad(str(e)) from None
 
 
-def _address(text: str | None, flag: str):
+def _address(text: str | None, flag: str, *, destination: bool = False):
     from mdteleop.net.udp import parse_hostport
 
     if text is None:
         raise _Bad(f"{flag} HOST:PORT is required")
     try:
-        return parse_hostport(text, what=flag)
+        addr = parse_hostport(text, what=flag)
     except ValueError as e:
         raise _Bad(str(e)) from None
+    if destination and addr[1] == 0:
+        raise _Bad(f"{flag} {text!r}: port 0 cannot be sent to (give the port the peer listens on)")
+    return addr
 
 
 def _open_log(path: Path | None, station: str, sc, psk: bytes, extra: dict[str, str]):
@@ -89,8 +114,11 @@ def _open_log(path: Path | None, station: str, sc, psk: bytes, extra: dict[str, 
     if path is None:
         return None
     meta = {"scenario": json.dumps(sc.model_dump(mode="json"), sort_keys=True), "key_fingerprint": key_fingerprint(psk), **extra}
+    parent = Path(path).parent
+    if not parent.is_dir():  # never created: a mistyped path must not scatter directories
+        what = "is not a directory" if parent.exists() else "does not exist (create it first)"
+        raise _Bad(f"--log: cannot write {str(path)!r}: directory {str(parent)!r} {what}")
     try:
-        Path(path).parent.mkdir(parents=True, exist_ok=True)
         return ProcessLogger(path, station=station, metadata=meta)
     except FileExistsError as e:
         raise _Bad(f"--log: {e} (a log is never overwritten: choose another name or remove it)") from None
@@ -102,12 +130,32 @@ def _discard_log(lg) -> None:
     """Close and remove a log opened before a set-up step failed (it would hold nothing)."""
     if lg is not None:
         lg.close()
-        lg.path.unlink(missing_ok=True)
+        path = getattr(lg, "path", None)  # None: a live view without a log file
+        if path is not None:
+            path.unlink(missing_ok=True)
 
 
-def _log_rate(value: str | None) -> float:
-    v = _positive(value, "frequency", "--log-rate")
-    return 1000.0 if v is None else v
+def _log_rate(value: str | None, rate_hz: float) -> float:
+    v = _positive(value, "frequency", "--log-rate", most=rate_hz, unit="Hz (the control rate: a tick is logged at most once)")
+    return min(1000.0, rate_hz) if v is None else v
+
+
+def _limits(max_force: str | None, max_velocity: str | None, workspace: str | None, methods: str | None):
+    from mdteleop.net.protocol import METHOD_CODES
+    from mdteleop.rt.session import TopLimits
+
+    d = TopLimits()
+    f = _positive(max_force, "force", "--max-force", most=1000.0, unit="N")
+    v = _positive(max_velocity, "velocity", "--max-velocity", most=10.0, unit="m/s")
+    w = _positive(workspace, "length", "--workspace", most=10.0, unit="m")
+    ms = d.methods
+    if methods is not None:
+        ms = tuple(m.strip().lower() for m in methods.split(","))
+        bad = [m for m in ms if m not in METHOD_CODES]
+        if bad or not ms:
+            raise _Bad(f"--methods {methods!r}: {bad[0] if bad else '(none)'!r} is not one of {', '.join(METHOD_CODES)}")
+    return TopLimits(f if f is not None else d.f_max_n, v if v is not None else d.v_max_m_per_s,
+                     w if w is not None else d.workspace_m, ms)
 
 
 def keygen_cmd(
@@ -133,64 +181,141 @@ def top_cmd(
     log: Optional[Path] = typer.Option(None, help="write an MCAP log (refused if the file exists)"),
     duration: Optional[str] = typer.Option(None, help="serve this long, e.g. '60s' (default: until SIGTERM/Ctrl-C)"),
     once: bool = typer.Option(False, help="exit when the first operator session is over and the robot is in safe stop"),
-    robot: str = typer.Option("sim", help="robot back-end: 'sim' or package.module:Class"),
+    robot: str = typer.Option("sim", help="robot back-end: 'sim', 'mujoco' (the arm, sensors and object in MuJoCo: "
+                              "pip install -e '.[mujoco]'), 'ros2' (a ROS 2 robot over DDS, topics in the [ros2] table "
+                              "of --config: pip install -e '.[ros2]') or package.module:Class"),
     camera: str = typer.Option("sim", help="video for the operator console: 'sim' (state frames, drawn in 3D), 'pattern' "
-                               "(synthetic JPEG frames carrying their number and capture time), 'opencv:N' or "
-                               "package.module:Class (a CameraBackend); frame rate: --fps"),
-    camera_size: str = typer.Option("640x480", help="image frame size WIDTHxHEIGHT [px]"),
+                               "(synthetic JPEG frames carrying their number and capture time), 'mujoco' (rendered "
+                               "images of the MuJoCo scene; needs --robot mujoco), 'opencv:N' or package.module:Class "
+                               "(a CameraBackend); frame rate: --fps; with --robot ros2 the robot's CompressedImage "
+                               "topic is the camera"),
+    camera_size: str = typer.Option("640x480", help="image frame size WIDTHxHEIGHT, each side 16..1920 px"),
     camera_quality: int = typer.Option(75, help="JPEG quality of image frames, 1..100"),
-    arm_window: Optional[str] = typer.Option(None, help="how long an ARM request enables a re-arm (default 1 s)"),
-    log_rate: Optional[str] = typer.Option(None, help="rate of the per-tick log topics (default 1000 Hz)"),
+    viewer: bool = typer.Option(False, help="open MuJoCo's passive viewer (--robot mujoco, needs a display)"),
+    foxglove: bool = typer.Option(False, "--foxglove", help="live view for the Foxglove app at --foxglove-address"),
+    foxglove_address: Optional[str] = typer.Option(None, help="HOST:PORT of the live view (default 127.0.0.1:8765; "
+                                                   "implies --foxglove)"),
+    arm_window: Optional[str] = typer.Option(None, help="how long an ARM request enables a re-arm (default 1 s, at most 10 s)"),
+    log_rate: Optional[str] = typer.Option(None, help="rate of the per-tick log topics (default 1000 Hz, at most the "
+                                           "control rate)"),
     realtime: bool = typer.Option(True, "--realtime/--no-realtime", help="ask for SCHED_FIFO (warns when refused)"),
     quiet: bool = typer.Option(False, help="print only safety events, warnings and errors"),
-    method: Optional[str] = typer.Option(None, help=SCENARIO_HELP),
-    limit: Optional[str] = typer.Option(None, help=SCENARIO_HELP),
-    velocity: Optional[str] = typer.Option(None, help=SCENARIO_HELP + " (unused by the TOP)"),
-    k_init: Optional[str] = typer.Option(None, help=SCENARIO_HELP + " (unused by the TOP)"),
-    stiffness: Optional[str] = typer.Option(None, help=SCENARIO_HELP),
-    fps: Optional[str] = typer.Option(None, help=SCENARIO_HELP),
-    rate: Optional[str] = typer.Option(None, help=SCENARIO_HELP + " Control rate, 1000 (default) or 4000 Hz."),
-    measuring_time: Optional[str] = typer.Option(None, help=SCENARIO_HELP),
-    no_dt: bool = typer.Option(False, "--no-dt", help=SCENARIO_HELP + " (unused by the TOP)"),
-    task: Optional[str] = typer.Option(None, help=SCENARIO_HELP),
-    seed: Optional[int] = typer.Option(None, help=SCENARIO_HELP + " Seeds the simulated world's sensor noise."),
-    config: Optional[Path] = typer.Option(None, help="scenario TOML file; flags override it"),
+    max_force: Optional[str] = typer.Option(None, help="limit: largest actuator force a session may use, and largest "
+                                            "master device force it may pass on (default 40 N, at most 1000 N)"),
+    max_velocity: Optional[str] = typer.Option(None, help="limit: largest reference velocity of a session, and of its "
+                                               "simulated operator (default 1 m/s, at most 10 m/s)"),
+    workspace: Optional[str] = typer.Option(None, help="limit: half-width of the cube around the origin the slave may "
+                                            "move in (default 0.5 m, at most 10 m)"),
+    methods: Optional[str] = typer.Option(None, help="limit: methods an operator may use, e.g. 'mdt,mdt-dt' (default all: "
+                                          "mmt, mdt, mdt-dt)"),
+    method: Optional[str] = typer.Option(None, help=PIN_HELP),
+    limit: Optional[str] = typer.Option(None, help=PIN_HELP),
+    velocity: Optional[str] = typer.Option(None, help=PIN_HELP),
+    k_init: Optional[str] = typer.Option(None, help=PIN_HELP),
+    stiffness: Optional[str] = typer.Option(None, help=PIN_HELP),
+    fps: Optional[str] = typer.Option(None, help=PIN_HELP),
+    rate: Optional[str] = typer.Option(None, help="Control rate of this TOP's loop, 1000 (default) or 4000 Hz; "
+                                       "sessions must propose the same."),
+    measuring_time: Optional[str] = typer.Option(None, help=PIN_HELP),
+    no_dt: bool = typer.Option(False, "--no-dt", help=PIN_HELP + " Deprecated."),
+    margin: Optional[str] = typer.Option(None, help=PIN_HELP),
+    task: Optional[str] = typer.Option(None, help=PIN_HELP),
+    seed: Optional[int] = typer.Option(None, help=PIN_HELP),
+    tilt: Optional[str] = typer.Option(None, help=PIN_HELP),
+    config: Optional[Path] = typer.Option(None, help="scenario TOML file: every value in it pins the sessions (flags "
+                                          "override it)"),
 ) -> None:
-    """Teleoperator station: the TOP controller with the simulated robot, environment, sensors and camera."""
-    from mdteleop.rt.cameras import CameraFeed, VideoSender, check_camera_spec, parse_size
+    """Teleoperator station: the TOP controller with the simulated robot, environment, sensors and camera.
+
+    Each operator session proposes its scenario; the TOP accepts it within its limits (--max-force,
+    --max-velocity, --workspace, --methods) and the values given to it with scenario flags, and
+    restarts its simulated world from it. Without scenario flags every OP chooses its own."""
+    from mdteleop.rt.cameras import CameraFeed, check_camera_spec
     from mdteleop.rt.common import Reporter
     from mdteleop.rt.devices import BackendUnavailable
     from mdteleop.rt.robots import make_robot
+    from mdteleop.rt.session import given_paths, pinned_values
     from mdteleop.rt.top import TopRuntime, key_line
 
     try:
         psk = _key(key)
-        sc = _scenario(config, dict(method=method, limit=limit, velocity=velocity, k_init=k_init, stiffness=stiffness, fps=fps,
-                                    rate=rate, measuring_time=measuring_time, no_dt=no_dt, task=task, seed=seed))
+        sc, data = _scenario(config, dict(method=method, limit=limit, velocity=velocity, k_init=k_init, stiffness=stiffness,
+                                          fps=fps, rate=rate, measuring_time=measuring_time, no_dt=no_dt, margin=margin,
+                                          task=task, seed=seed, tilt=tilt), given=True)
+        pinned = pinned_values(sc, [p for p in given_paths(data) if p != "rate_hz"])
+        limits = _limits(max_force, max_velocity, workspace, methods)
+        if "op.method" in pinned and pinned["op.method"] not in limits.methods:
+            raise _Bad(f"--method {pinned['op.method']} is not among --methods {','.join(limits.methods)}")
         addr = _address(listen, "--listen")
         serve_s = _positive(duration, "time", "--duration")
-        window = _positive(arm_window, "time", "--arm-window")
-        lrate = _log_rate(log_rate)
+        from mdteleop.rt.camera_feed import VideoSender as FeedSender
+        from mdteleop.rt.camera_feed import make_video, parse_size
+        from mdteleop.rt.cameras import VideoSender
+
         try:
-            check_camera_spec(camera)
             cam_w, cam_h = parse_size(camera_size)
+            if camera not in ("sim", "mujoco"):
+                check_camera_spec(camera)
             if not 1 <= camera_quality <= 100:
                 raise ValueError(f"--camera-quality {camera_quality} not in 1..100")
-            rb = make_robot(robot, sc)
+        except ValueError as e:
+            raise _Bad(str(e)) from None
+        if camera == "mujoco" and robot != "mujoco":
+            raise _Bad(f"--camera mujoco renders the MuJoCo scene: it needs --robot mujoco (got --robot {robot})")
+        if viewer and robot != "mujoco":
+            raise _Bad(f"--viewer shows the MuJoCo scene: it needs --robot mujoco (got --robot {robot})")
+        if viewer:
+            from mdteleop.mujoco.robot import has_display
+
+            if not has_display():
+                raise _Bad("--viewer needs a display (neither DISPLAY nor WAYLAND_DISPLAY is set); run without --viewer, "
+                           "or use --camera mujoco to see the scene on the operator's side")
+        window = _positive(arm_window, "time", "--arm-window", most=ARM_WINDOW_BOUND_S, unit="s")
+        lrate = _log_rate(log_rate, sc.rate_hz)
+        silent: list[str] = []
+        try:
+            if robot == "ros2":
+                from mdteleop.cli.ros2_cmds import make_ros2_robot
+
+                rb, silent = make_ros2_robot(sc, config, Reporter("top", quiet=quiet).line)
+            else:
+                rb = make_robot(robot, sc)
         except (ValueError, BackendUnavailable) as e:
             raise _Bad(str(e)) from None
-        video = None
-        if camera != "sim":
-            try:
-                video = VideoSender(CameraFeed(camera, width=cam_w, height=cam_h, fps=sc.world.fps, quality=camera_quality))
-            except (ValueError, BackendUnavailable) as e:
-                rb.close()
-                raise _Bad(str(e)) from None
-        lg = _open_log(log, "top", sc, psk, {"listen": f"{addr[0]}:{addr[1]}", "robot": robot, "camera": camera})
-        reporter = Reporter("top", lg, quiet=quiet)
         try:
-            rt = TopRuntime(sc, psk, addr, robot=rb, log=lg, reporter=reporter, log_rate_hz=lrate,
-                            arm_window_s=window or 1.0, once=once, video=video)
+            if camera in ("sim", "mujoco"):
+                video = make_video(camera, sc, rb, cam_w, cam_h)
+                if video is None and getattr(rb, "camera", None) is not None:
+                    video = FeedSender(rb.camera)  # a ROS 2 robot's camera images go to the OP on the video stream
+            else:
+                video = VideoSender(CameraFeed(camera, width=cam_w, height=cam_h, fps=sc.world.fps, quality=camera_quality))
+            if viewer:
+                rb.open_viewer()
+        except (ValueError, BackendUnavailable) as e:
+            rb.close()
+            raise _Bad(str(e)) from None
+        lg = _open_log(log, "top", sc, psk, {"listen": f"{addr[0]}:{addr[1]}", "robot": robot, "camera": camera})
+        try:
+            from mdteleop.cli.ros2_cmds import open_view
+
+            lg = open_view(foxglove, foxglove_address, "top", lg)
+        except _Bad:
+            _discard_log(lg)
+            if video is not None:
+                video.close()
+            rb.close()
+            raise
+        if hasattr(lg, "view") and getattr(rb, "camera", None) is not None:
+            rb.camera.view = lg.view
+        reporter = Reporter("top", lg, quiet=quiet)
+        if hasattr(rb, "reporter"):
+            rb.reporter = reporter
+        if silent:
+            reporter.event("warning", f"warning: robot topic(s) {', '.join(silent)} silent after the wait: the TOP "
+                           "refuses to arm until every subscribed stream publishes")
+        try:
+            rt = TopRuntime(sc, psk, addr, limits=limits, pinned=pinned, robot=rb, log=lg, reporter=reporter,
+                            log_rate_hz=lrate, arm_window_s=window or 1.0, once=once, video=video)
         except OSError as e:
             _discard_log(lg)
             if video is not None:
@@ -199,17 +324,26 @@ def top_cmd(
     except _Bad as e:
         _fail(str(e))
     if video is not None:
-        reporter.line(f"camera {camera}: {cam_w}x{cam_h} JPEG q{camera_quality} at {sc.world.fps:g} fps (worker pid "
-                      f"{video.camera.proc.pid})")
+        proc = getattr(video.camera, "proc", None)
+        reporter.line(f"camera {camera}: {cam_w}x{cam_h} JPEG q{camera_quality} at {sc.world.fps:g} fps"
+                      + (f" (worker pid {proc.pid})" if proc is not None else ""))
     reporter.line(f"{rt.describe()}; {key_line(psk)}")
+    if hasattr(lg, "view"):
+        reporter.line(f"foxglove live view at {lg.view.url}")
     try:
         stats = rt.run(serve_s, realtime=realtime)
         reporter.line(stats.summary())
+        if hasattr(rt.robot, "status_line"):
+            reporter.line(rt.robot.status_line())
         snap = rt.snapshot()
         reporter.line("counters: " + ", ".join(f"{k}={snap[k]}" for k in (
-            "status_name", "rx_commands", "rx_stale", "rx_old", "rx_bad", "rt_holds", "rt_safe_stops", "rt_arms",
+            "status_name", "rt_sessions", "rt_sessions_refused", "rx_commands", "rx_stale", "rx_old", "rx_late", "rx_bad",
+            "rt_holds", "rt_safe_stops", "rt_stalls", "rt_arms",
             "rt_arm_flags_ignored", "endpoint_received", "endpoint_rejected_bad_tag", "endpoint_rejected_replay",
-            "endpoint_rejected_malformed", "link_unknown_session")))
+            "endpoint_rejected_malformed", "link_unknown_session", "link_off_path", "link_path_migrations")))
+        if video is not None and hasattr(video.camera, "stats"):
+            cam = {**video.counters(), **{f"camera_{k}": v for k, v in video.camera.stats().items()}}
+            reporter.line("camera: " + ", ".join(f"{k}={v}" for k, v in cam.items()))
     finally:
         rt.close()
         if lg is not None:
@@ -224,6 +358,9 @@ def op_cmd(
                                              "(refused if the file exists, unless --force)"),
     force: bool = typer.Option(False, help="overwrite an existing --json file"),
     bind: Optional[str] = typer.Option(None, help="local UDP address (default: any address, any free port)"),
+    foxglove: bool = typer.Option(False, "--foxglove", help="live view for the Foxglove app at --foxglove-address"),
+    foxglove_address: Optional[str] = typer.Option(None, help="HOST:PORT of the live view (default 127.0.0.1:8765; "
+                                                   "implies --foxglove)"),
     device: str = typer.Option("sim", help="haptic device: sim, pointer (the console page's pointer and arrow keys; "
                                "needs --console), forcedimension, openhaptics or package.module:Class"),
     console: Optional[str] = typer.Option(None, "--console", help="serve the operator console in the browser at "
@@ -238,12 +375,14 @@ def op_cmd(
     auto_rearm: bool = typer.Option(False, help="the simulated operator re-arms the TOP by itself after a safe stop once "
                                     "the link is fresh (for unattended experiments; off by default)"),
     connect_timeout: Optional[str] = typer.Option(None, help="give up when the TOP has not answered and armed in this "
-                                                  "time (default 10 s)"),
-    max_delay: Optional[str] = typer.Option(None, help="largest round trip MDT can compensate (default 4 s)"),
-    log_rate: Optional[str] = typer.Option(None, help="rate of the per-tick log topics (default 1000 Hz)"),
+                                                  "time (default 10 s, at most 1 h)"),
+    max_delay: Optional[str] = typer.Option(None, help="largest round trip MDT can compensate (default 4 s, at most 10 s)"),
+    log_rate: Optional[str] = typer.Option(None, help="rate of the per-tick log topics (default 1000 Hz, at most the "
+                                           "control rate)"),
     realtime: bool = typer.Option(True, "--realtime/--no-realtime", help="ask for SCHED_FIFO (warns when refused)"),
     quiet: bool = typer.Option(False, help="no metrics on stdout; only safety events, warnings and errors on stderr"),
-    method: Optional[str] = typer.Option(None, help=SCENARIO_HELP),
+    method: Optional[str] = typer.Option(None, help=SCENARIO_HELP + " mmt, mdt (the paper's) or mdt-dt; OP and TOP "
+                                         "must agree"),
     limit: Optional[str] = typer.Option(None, help=SCENARIO_HELP),
     velocity: Optional[str] = typer.Option(None, help=SCENARIO_HELP),
     k_init: Optional[str] = typer.Option(None, help=SCENARIO_HELP),
@@ -251,13 +390,14 @@ def op_cmd(
     fps: Optional[str] = typer.Option(None, help=SCENARIO_HELP),
     rate: Optional[str] = typer.Option(None, help=SCENARIO_HELP + " Control rate, 1000 (default) or 4000 Hz."),
     measuring_time: Optional[str] = typer.Option(None, help=SCENARIO_HELP),
-    no_dt: bool = typer.Option(False, "--no-dt", help=SCENARIO_HELP),
-    margin: Optional[str] = typer.Option(None, help=SCENARIO_HELP + " Added to Δt in the MDT compensation "
+    no_dt: bool = typer.Option(False, "--no-dt", help=SCENARIO_HELP + " Deprecated."),
+    margin: Optional[str] = typer.Option(None, help=SCENARIO_HELP + " Added to Δt by method mdt-dt "
                                          "(default 5 ms; over the loopback relay, 10 ms removed the residual model jump "
                                          "when the shift limit did not bind)."),
     task: Optional[str] = typer.Option(None, help=SCENARIO_HELP),
     duration: Optional[str] = typer.Option(None, help=SCENARIO_HELP + " Maximum trial duration (default 20 s)."),
     seed: Optional[int] = typer.Option(None, help=SCENARIO_HELP + " Seeds the simulated operator."),
+    tilt: Optional[str] = typer.Option(None, help=SCENARIO_HELP + " (where the simulated operator's targets are)"),
     config: Optional[Path] = typer.Option(None, help="scenario TOML file; flags override it"),
 ) -> None:
     """Operator station: the OP controller with the simulated device and operator; runs one trial."""
@@ -272,12 +412,13 @@ def op_cmd(
         psk = _key(key)
         sc = _scenario(config, dict(method=method, limit=limit, velocity=velocity, k_init=k_init, stiffness=stiffness, fps=fps,
                                     rate=rate, measuring_time=measuring_time, no_dt=no_dt, margin=margin, task=task,
-                                    duration=duration, seed=seed))
-        addr = _address(connect, "--connect")
+                                    duration=duration, seed=seed, tilt=tilt))
+        addr = _address(connect, "--connect", destination=True)
         bind_addr = None if bind is None else _address(bind, "--bind")
-        timeout = _positive(connect_timeout, "time", "--connect-timeout")
-        mdelay = _positive(max_delay, "time", "--max-delay")
-        lrate = _log_rate(log_rate)
+        timeout = _positive(connect_timeout, "time", "--connect-timeout", most=CONNECT_TIMEOUT_BOUND_S, unit="s")
+        mdelay = _positive(max_delay, "time", "--max-delay", most=MAX_DELAY_BOUND_S,
+                           unit="s (the master history holds rate x this many samples)")
+        lrate = _log_rate(log_rate, sc.rate_hz)
         if json_path is not None:
             try:
                 check_output(json_path, "--json", force=force)
@@ -300,6 +441,14 @@ def op_cmd(
         if device == "pointer":
             dev.attach(con[0])
         lg = _open_log(log, "op", sc, psk, {"connect": f"{addr[0]}:{addr[1]}", "device": device})
+        try:
+            from mdteleop.cli.ros2_cmds import open_view
+
+            lg = open_view(foxglove, foxglove_address, "op", lg)
+        except _Bad:
+            _discard_log(lg)
+            dev.close()
+            raise
         if con is not None:
             from mdteleop.console.feed import ConsoleReporter
 
@@ -323,6 +472,8 @@ def op_cmd(
         if console_remote:
             reporter.line("warning: the console listens on a non-loopback address: anyone who reaches it with the "
                           "token can drive the OP")
+    if hasattr(lg, "view"):
+        reporter.line(f"foxglove live view at {lg.view.url}")
     code = 0
     try:
         stats = rt.run(realtime=realtime)
@@ -354,12 +505,12 @@ def op_cmd(
             code = rt.fail_code or 1
         elif rt.interrupted_by is not None:
             code = 128 + rt.interrupted_by
-        elif not rt.completed:
+            reporter.line(f"interrupted by signal {rt.interrupted_by}: trial not finished")
+        elif not rt.started:
             code = 1
         elif not rt.valid:
-            stops = ", ".join(f"{t:.3f} s" for t in rt.top_stops_in_trial)
-            reporter.line(f"TRIAL INVALID: the TOP went to safe stop during the trial (at {stops}); the metrics "
-                          "do not describe the scenario (runtime.valid = false)")
+            reporter.line(f"TRIAL INVALID: {'; '.join(rt.invalid_reasons)}; the metrics do not describe the scenario "
+                          "(runtime.valid = false)")
             code = 3
     finally:
         rt.close()
@@ -435,7 +586,7 @@ def relay_cmd(
 
     try:
         lst = _address(listen, "--listen")
-        dst = _address(to, "--to")
+        dst = _address(to, "--to", destination=True)
         rt = _quantity(delay, "time", "--delay")
         fwd = _quantity(delay_forward, "time", "--delay-forward")
         bwd = _quantity(delay_backward, "time", "--delay-backward")
@@ -492,7 +643,7 @@ def summarize_cmd(
 
     try:
         d = summarize_log(path)
-    except (FileNotFoundError, ValueError) as e:
+    except (FileNotFoundError, ValueError) as e:  # missing, not MCAP, damaged
         _fail(str(e))
     if as_json:
         typer.echo(json.dumps(clean_json(d), indent=2, sort_keys=True))
@@ -523,7 +674,11 @@ def register(app: typer.Typer) -> None:
     app.command("relay")(relay_cmd)
     log_app = typer.Typer(no_args_is_help=True, help="Inspect MCAP logs of networked runs.")
     log_app.command("summarize")(summarize_cmd)
+    from mdteleop.cli.ros2_cmds import export_cmd, ros2_sim_cmd
+
+    log_app.command("export")(export_cmd)
     app.add_typer(log_app, name="log")
+    app.command("ros2-sim")(ros2_sim_cmd)
 
 
 if __name__ == "__main__":  # pragma: no cover

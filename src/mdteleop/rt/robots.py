@@ -8,8 +8,10 @@ hardware adds its own limits (joint torques, workspace) and its own hardware wat
 
 Back-ends: ``sim`` (:class:`SimulatedRobot`, the default: the scenario's simulated
 slave, soft environment, sensors and camera, the same compiled code as ``mdteleop
-simulate``) or ``package.module:Class`` for a class implementing :class:`RobotBackend`,
-constructed as ``Class(scenario)``.
+simulate``), ``mujoco`` (``mdteleop.mujoco.robot.MujocoRobot``: the arm, sensors and
+object in MuJoCo), ``ros2`` (:class:`mdteleop.ros2.robot.Ros2Robot`, a ROS 2 robot over
+DDS), both optional extras imported only when selected, or ``package.module:Class`` for a
+class implementing :class:`RobotBackend`, constructed as ``Class(scenario)``.
 """
 
 from __future__ import annotations
@@ -70,8 +72,23 @@ class RobotBackend(ABC):
         """Bring the robot to a safe state when the TOP process ends (default: zero force)."""
         self.actuate((0.0, 0.0, 0.0))
 
-    def new_trial(self, tick: int) -> None:
-        """A new operator session starts a new trial at control tick ``tick``.
+    def stale(self) -> str | None:
+        """Why the readings of the last :meth:`sense` cannot be trusted (a sensor stream
+        older than its limit, or silent), or None when they are fresh (default: always fresh).
+
+        While it is not None the TOP treats the robot like a lost operator link: it holds
+        (then safe-stops after ``stop_s``), passes no command to the station, and refuses
+        to arm, with this text in the safety event."""
+        return None
+
+    def station_state(self, t_s: float, status: int, reference_m: Vec3, session: int) -> None:
+        """The TOP station's state at this tick, before :meth:`actuate`: status
+        (``stations.top.TOP_RUNNING/HOLD/STOPPED``), the position reference it tracks [m]
+        and the operator session number (default: nothing)."""
+
+    def new_trial(self, tick: int, sc: Scenario | None = None) -> None:
+        """A new operator session starts a new trial at control tick ``tick``, with the session's
+        scenario ``sc`` (what the OP proposed and the TOP accepted).
 
         Default: nothing (a real robot and its environment stay as they are)."""
 
@@ -111,10 +128,13 @@ class SimulatedRobot(RobotBackend):
     def safe_stop(self) -> None:
         """Nothing to do: the simulated slave simply stops being integrated."""
 
-    def new_trial(self, tick: int) -> None:
-        """Restart the simulated world from the scenario's start, its sensors and camera
-        counting from this tick and its noise from the scenario's seed: every session of a
-        serving TOP is the same trial as ``simulate`` runs."""
+    def new_trial(self, tick: int, sc: Scenario | None = None) -> None:
+        """Restart the simulated world from the session scenario's start (``sc``, default the
+        last one), its sensors and camera counting from this tick and its noise from that
+        scenario's seed: every session of a serving TOP is the trial ``simulate`` runs for the
+        scenario the OP proposed (its areas, stiffness, camera, seed)."""
+        if sc is not None:
+            self.sc = sc
         self.world = RemoteWorld(self.sc)
         self._tick0 = int(tick)
 
@@ -125,11 +145,18 @@ class SimulatedRobot(RobotBackend):
 
 
 ROBOTS = {"sim": SimulatedRobot}
+# imported only when selected
+LAZY_ROBOTS = {"mujoco": "mdteleop.mujoco.robot:MujocoRobot", "ros2": "mdteleop.ros2.robot:Ros2Robot"}
 
 
 def make_robot(spec: str, sc: Scenario) -> RobotBackend:
-    """The robot back-end named ``spec`` (``sim`` or ``package.module:Class``); ``ValueError`` for a bad name."""
-    cls = ROBOTS.get(spec) or load_class(spec, RobotBackend, "robot", tuple(ROBOTS))
+    """The robot back-end named ``spec`` (``sim``, ``mujoco``, ``ros2`` or ``package.module:Class``);
+    ``ValueError`` for a bad name, ``BackendUnavailable`` when its library is missing."""
+    if spec == "ros2":  # optional extra: says what to install when cyclonedds is missing
+        from mdteleop.ros2 import require
+
+        require()
+    cls = ROBOTS.get(spec) or load_class(LAZY_ROBOTS.get(spec, spec), RobotBackend, "robot", tuple(ROBOTS) + tuple(LAZY_ROBOTS))
     robot = cls(sc)
     g = np.asarray(robot.sensor_geometry, dtype=np.float64)
     if g.ndim != 2 or g.shape[1] != 6 or not np.all(np.isfinite(g)):

@@ -158,6 +158,26 @@ def main() -> None:
         lat = np.array(lat)
         print(f"\nconsole added display latency (OP receive -> draw), {len(lat)} frames: p50 {np.median(lat):.1f} ms, "
               f"p95 {np.percentile(lat, 95):.1f} ms (target <= 26.7 ms)")
+        stages(results)
+
+
+STAGES = (("OP receive -> console process", "t_op_recv", "t_feed"), ("console process -> WebSocket send", "t_feed", "t_send"),
+          ("WebSocket send -> page receive", "t_send", "t_page_recv"), ("page receive -> next frame", "t_page_recv", "t_paint"),
+          ("frame -> draw calls issued", "t_paint", "t_drawn"))
+
+
+def stages(results: list[dict]) -> None:
+    """Where the display latency goes: p50/p95 of each stage (host wall clock, one host)."""
+    print("stage                                   p50 [ms]  p95 [ms]")
+    for name, a, b in STAGES:
+        d = []
+        for r in results:
+            ps = [q for q in r.get("paints", []) if q.get("t_op_recv")]
+            if ps:
+                t_first = ps[0]["t_paint"]
+                d += [q[b] - q[a] for q in ps if q["t_paint"] > t_first + 1000 and q.get(a) and q.get(b)]
+        if d:
+            print(f"{name:38s}  {np.median(d):8.1f}  {np.percentile(d, 95):8.1f}")
 
 
 if __name__ == "__main__":

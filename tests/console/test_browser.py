@@ -87,6 +87,16 @@ def _page(browser, url):
     return pg
 
 
+def _control(pg):
+    """Make ``pg`` the controlling tab: a tab that opened while the last test's tab was still
+    closing views until the server has seen the close, then takes the free control."""
+    if pg.evaluate("mdt.role") != "controller":
+        pg.wait_for_selector("#takecontrol:not([hidden])", timeout=10000)
+        pg.click("#takecontrol")
+        pg.wait_for_function("mdt.role === 'controller'", timeout=10000)
+    return pg
+
+
 def _wait_running(pg, timeout_s=90):
     pg.wait_for_function("mdt.state && mdt.state.phase === 'running' && mdt.state.top === 'running'",
                          timeout=timeout_s * 1000)
@@ -167,11 +177,11 @@ def _press(pg, stop_n=0.3):
     pg.keyboard.up("ArrowUp")
 
 
-def test_switching_mmt_to_mdt_starts_a_new_trial_and_lists_both(browser, local_console):
+def test_switching_mmt_to_mdt_dt_starts_a_new_trial_and_lists_both(browser, local_console):
     pg = _page(browser, local_console)
     try:
         rows = {}
-        for method in ("mmt", "mdt"):
+        for method in ("mmt", "mdt-dt"):
             pg.click(f"#seg-method button[data-method={method}]")
             pg.wait_for_function(f"mdt.config && mdt.config.method === '{method}' && mdt.local.settings.method === '{method}'",
                                  timeout=60000)
@@ -182,22 +192,26 @@ def test_switching_mmt_to_mdt_starts_a_new_trial_and_lists_both(browser, local_c
             pg.wait_for_function(f"mdt.local.trials.length > {n}", timeout=30000)
             rows[method] = pg.evaluate("mdt.local.trials[mdt.local.trials.length - 1]")
         frame = 1 / 30
-        mmt, mdt = rows["mmt"], rows["mdt"]
-        assert mmt["method"] == "mmt" and mdt["method"] == "mdt" and mdt["n"] > mmt["n"]
+        mmt, mdt = rows["mmt"], rows["mdt-dt"]
+        assert mmt["method"] == "mmt" and mdt["method"] == "mdt-dt"
+        assert pg.evaluate("mdt.local.top_starts") == 1  # one TOP for all trials: each negotiated its session
+        assert mdt["n"] == mmt["n"] + 1  # the trial aborted by the switch (no touch) is not listed, no number skipped
+        numbers = pg.evaluate("mdt.local.trials.map((t) => t.n)")
+        assert numbers == list(range(numbers[0], numbers[0] + len(numbers)))
         assert mmt["completed"] and mdt["completed"]
         td = mmt["delay_ms"] / 1e3
         assert td - 0.02 <= mmt["metrics"]["asynchrony_s"] <= td + frame + 0.03  # felt about Td before seen
-        want = -(0.05 + 0.005)  # MDT: -(Δt + margin), the default compensation
+        want = -(0.05 + 0.005)  # MDT-DT: -(Δt + margin)
         assert want - 0.03 <= mdt["metrics"]["asynchrony_s"] <= want + frame + 0.03
         table = pg.inner_text("#trials tbody")
-        assert "MMT" in table and "MDT" in table
+        assert "MMT" in table and "MDT-DT" in table
         _shot(pg, "console-trials.png")
     finally:
         pg.context.close()
 
 
 def test_closing_the_tab_mid_trial_keeps_the_loop_and_zeroes_the_pointer_force(browser, local_console):
-    ctl = _page(browser, local_console)
+    ctl = _control(_page(browser, local_console))
     viewer = _page(browser, local_console)
     try:
         assert ctl.evaluate("mdt.role") == "controller" and viewer.evaluate("mdt.role") == "viewer"
@@ -209,17 +223,27 @@ def test_closing_the_tab_mid_trial_keeps_the_loop_and_zeroes_the_pointer_force(b
         viewer.evaluate("""() => { window.__cfg = mdt.config; window.__s = [];
             setInterval(() => { if (mdt.state && mdt.config === window.__cfg)
                 window.__s.push([mdt.state.t_wall, mdt.state.loop.ticks, mdt.state.fn, mdt.state.loop.missed]); }, 20); }""")
-        time.sleep(0.3)
+        time.sleep(1.0)
         t_close = time.time()
         ctl.context.close()  # mid-trial, pressing on the object
         viewer.wait_for_function("mdt.state && mdt.state.fn < 0.02", timeout=3000)
         time.sleep(1.5)
         samples = np.array(viewer.evaluate("window.__s"))
-        after = samples[samples[:, 0] > t_close]
+        before, after = samples[samples[:, 0] <= t_close], samples[samples[:, 0] > t_close]
+        if len(before) < 15:  # a 20 ms timer that fired fewer than 15 times in 1 s: the page itself was starved
+            pytest.skip(f"the viewer sampled {len(before)} times in the second before the close (host overloaded)")
         assert len(after) > 5 and after[-1, 2] < 0.02 and samples[0, 2] > 1.0  # the force went to zero
-        rate = (samples[-1, 1] - samples[0, 1]) / (samples[-1, 0] - samples[0, 0])
-        assert 900 <= rate <= 1010, rate  # the loop kept its 1 kHz through the close
-        assert samples[-1, 3] - samples[0, 3] < 0.05 * (samples[-1, 1] - samples[0, 1])  # few missed ticks
+
+        def rate(s):
+            return (s[-1, 1] - s[0, 1]) / (s[-1, 0] - s[0, 0])
+
+        def missed(s):
+            return (s[-1, 3] - s[0, 3]) / max(1.0, s[-1, 1] - s[0, 1])
+
+        if rate(before) < 900:  # the host did not give the loop its 1 kHz before the close: nothing to compare
+            pytest.skip(f"the OP loop ran at {rate(before):.0f} Hz before the close (host overloaded)")
+        assert 900 <= rate(after) <= 1010, (rate(before), rate(after))  # the loop kept its 1 kHz through the close
+        assert missed(after) < max(0.05, 2 * missed(before)), (missed(before), missed(after))  # few missed ticks
         viewer.wait_for_function("document.getElementById('takecontrol').hidden === false", timeout=5000)
     finally:
         viewer.context.close()

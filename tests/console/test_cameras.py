@@ -7,17 +7,15 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from mdteleop.rt.cameras import (
+from mdteleop.rt.camera_feed import (
     CameraFeed,
-    PatternCamera,
     VideoSender,
-    check_camera_spec,
     decode_image_header,
-    decode_pattern,
     encode_image_frame,
     encode_jpeg,
     parse_size,
 )
+from mdteleop.rt.cameras import PatternCamera, check_camera_spec, decode_pattern
 from mdteleop.rt.devices import BackendUnavailable
 
 

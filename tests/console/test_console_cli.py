@@ -9,8 +9,11 @@ import pytest
 CLI = [sys.executable, "-m", "mdteleop.cli.main"]
 
 
-def _run(*args, tmp_path):
-    return subprocess.run(CLI + list(args), capture_output=True, text=True, timeout=60, cwd=tmp_path)
+def _run(*args, tmp_path, env=None):
+    import os
+
+    return subprocess.run(CLI + list(args), capture_output=True, text=True, timeout=60, cwd=tmp_path,
+                          env={**os.environ, **(env or {})})
 
 
 @pytest.fixture
@@ -55,6 +58,17 @@ def test_top_camera_errors(tmp_path, key):
 
 def test_console_command_errors(tmp_path):
     for args, msg in ((["--listen", "10.1.2.3:0"], "--remote"), (["--delay", "5s"], "delay_ms"),
-                      (["--method", "xyz"], "method"), (["--camera", "opencv:0"], "sim or pattern")):
+                      (["--method", "xyz"], "method"), (["--camera", "opencv:0"], "offers sim, pattern"),
+                      (["--world", "gazebo"], "--world 'gazebo'")):
         r = _run("console", *args, tmp_path=tmp_path)
         assert r.returncode == 2 and r.stderr.count("\n") == 1 and msg in r.stderr, (args, r.stderr)
+
+
+def test_console_world_mujoco_without_mujoco_is_one_line(tmp_path):
+    """Where MuJoCo is not importable (PYTHONPATH shadows it with a module that fails), --world mujoco
+    is one line, exit 2."""
+    fake = tmp_path / "shadow"
+    fake.mkdir()
+    (fake / "mujoco.py").write_text("raise ImportError('no mujoco here')\n")
+    r = _run("console", "--world", "mujoco", tmp_path=tmp_path, env={"PYTHONPATH": str(fake)})
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "--world mujoco" in r.stderr, r.stderr

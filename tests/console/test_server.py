@@ -187,3 +187,48 @@ def test_view_responses_must_fit_the_view():
                 {"view": "rate", "answers": {"r": 1, "zz": 1}}):
         with pytest.raises(Exception):
             check_response(view, bad)
+
+
+def test_extension_routes_messages_and_numbered_events():
+    from aiohttp import web
+
+    async def go():
+        srv, op, base = await _server()
+        got = []
+
+        async def study(request):
+            return web.json_response({"study": True})
+
+        def on_rating(c, msg):
+            v = msg.get("value")
+            if not isinstance(v, int) or not 1 <= v <= 7:
+                raise ValueError(f"rating {v!r}")
+            got.append((c.cid, v))
+
+        with pytest.raises(ValueError):
+            srv.on_message("pointer", on_rating)  # the console's own types stay its own
+        with pytest.raises(ValueError):
+            srv.add_route("GET", "/ws", study)
+        srv.on_message("rating", on_rating)
+        srv.add_route("GET", "/study", study)
+        try:
+            async with aiohttp.ClientSession(cookie_jar=aiohttp.CookieJar(unsafe=True)) as s:
+                async with s.get(f"{base}/study") as r:
+                    assert r.status == 403  # behind the token like the page
+                async with s.get(f"{base}/study?token=sekrit-token") as r:
+                    assert r.status == 200 and (await r.json()) == {"study": True}
+                    assert "Content-Security-Policy" in r.headers
+                srv.add_event("trial", "trial 1: MMT")
+                op.send(F.encode_json(F.T_EVENT, {"kind": "armed", "text": "armed", "t_s": 0.1}))
+                await asyncio.sleep(0.2)
+                ws = await s.ws_connect(f"{base}/ws?token=sekrit-token", headers={"Origin": base})
+                hello = json.loads((await ws.receive()).data)
+                assert [(e["seq"], e["text"]) for e in hello["events"]] == [(1, "trial 1: MMT"), (2, "armed")]
+                for v in (3, 99, "x"):
+                    await ws.send_str(json.dumps({"type": "rating", "value": v}))
+                await asyncio.sleep(0.2)
+                await ws.close()
+            assert got == [(hello["cid"], 3)] and srv.refused["bad_value"] == 2
+        finally:
+            await srv.stop()
+    run(go())

@@ -20,12 +20,15 @@ def console_cmd(
     remote: bool = typer.Option(False, "--remote", help="allow a non-loopback --listen address (anyone who reaches it "
                                 "with the URL's token can use the console)"),
     open_browser: bool = typer.Option(False, "--open", help="open the console in the default browser"),
-    method: str = typer.Option("mmt", help="first trial's method: mmt or mdt (switch in the page)"),
+    method: str = typer.Option("mmt", help="first trial's method: mmt, mdt or mdt-dt (switch in the page)"),
     delay: str = typer.Option("200ms", help="first trial's round-trip delay Td (split equally)"),
     limit: str = typer.Option("5cm", help="MDT shift limit x_limit"),
     stiffness: str = typer.Option("25N/cm", help="the object's stiffness"),
     k_init: str = typer.Option("5N/cm", help="prior stiffness rendered until the measured one arrives"),
-    camera: str = typer.Option("sim", help="the TOP's camera: sim (the scene drawn from state frames) or pattern"),
+    world: str = typer.Option("sim", help="the remote world: sim (built in) or mujoco (a 7-DoF arm in MuJoCo, its "
+                              "camera's rendered images shown in the page; pip install -e '.[mujoco]')"),
+    camera: Optional[str] = typer.Option(None, help="the TOP's camera: sim (the scene drawn from state frames) or pattern; "
+                                         "with --world mujoco: mujoco (default) or sim"),
     force_limit: str = typer.Option("4N", help="force limit line of the page (the paper's Experiment B: 4 N)"),
     out: Optional[Path] = typer.Option(None, help="keep each trial's JSON result and MCAP logs in this directory "
                                        "(default: a temporary directory, removed at exit)"),
@@ -54,8 +57,19 @@ def console_cmd(
                                      "stiffness_n_per_cm": vals["--stiffness"], "prior_n_per_cm": vals["--k-init"]})
         if not 0 < vals["--force-limit"] <= 100:
             raise ValueError(f"--force-limit {force_limit!r} not in (0, 100] N")
-        if camera not in ("sim", "pattern"):
-            raise ValueError(f"--camera {camera!r}: the local console offers sim or pattern")
+        if world not in ("sim", "mujoco"):
+            raise ValueError(f"--world {world!r} is not sim or mujoco")
+        if world == "mujoco":
+            from mdteleop.mujoco import require
+
+            try:
+                require()
+            except BackendUnavailable as e:
+                raise ValueError(f"--world mujoco: {e}") from None
+        camera = camera or ("mujoco" if world == "mujoco" else "sim")
+        offered = ("sim", "pattern", "mujoco") if world == "mujoco" else ("sim", "pattern")
+        if camera not in offered:
+            raise ValueError(f"--camera {camera!r}: the local console offers {', '.join(offered)} with --world {world}")
         check_camera_spec(camera)
         host, port = parse_console_address(listen, "--listen")
         lsock = bind_console(host, port, allow_remote=remote, flag="--listen", remote_flag="--remote")
@@ -67,6 +81,7 @@ def console_cmd(
     token = new_token()
     url = console_url(lsock, token)
     lc = LocalConsole(settings, workdir=workdir, keep=keep, camera=camera, quiet=quiet,
+                      top_args=("--robot", "mujoco") if world == "mujoco" else (),
                       log=lambda s: typer.echo(s, err=True))
 
     def ready() -> None:

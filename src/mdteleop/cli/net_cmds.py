@@ -230,7 +230,7 @@ def top_cmd(
     Each operator session proposes its scenario; the TOP accepts it within its limits (--max-force,
     --max-velocity, --workspace, --methods) and the values given to it with scenario flags, and
     restarts its simulated world from it. Without scenario flags every OP chooses its own."""
-    from mdteleop.rt.cameras import CameraFeed, check_camera_spec
+    from mdteleop.rt.cameras import check_camera_spec
     from mdteleop.rt.common import Reporter
     from mdteleop.rt.devices import BackendUnavailable
     from mdteleop.rt.robots import make_robot
@@ -248,17 +248,14 @@ def top_cmd(
             raise _Bad(f"--method {pinned['op.method']} is not among --methods {','.join(limits.methods)}")
         addr = _address(listen, "--listen")
         serve_s = _positive(duration, "time", "--duration")
-        from mdteleop.rt.camera_feed import VideoSender as FeedSender
         from mdteleop.rt.camera_feed import make_video, parse_size
-        from mdteleop.rt.cameras import VideoSender
 
         try:
             cam_w, cam_h = parse_size(camera_size)
-            if camera not in ("sim", "mujoco"):
-                check_camera_spec(camera)
+            check_camera_spec(camera)
             if not 1 <= camera_quality <= 100:
                 raise ValueError(f"--camera-quality {camera_quality} not in 1..100")
-        except ValueError as e:
+        except (ValueError, BackendUnavailable) as e:
             raise _Bad(str(e)) from None
         if camera == "mujoco" and robot != "mujoco":
             raise _Bad(f"--camera mujoco renders the MuJoCo scene: it needs --robot mujoco (got --robot {robot})")
@@ -283,12 +280,8 @@ def top_cmd(
         except (ValueError, BackendUnavailable) as e:
             raise _Bad(str(e)) from None
         try:
-            if camera in ("sim", "mujoco"):
-                video = make_video(camera, sc, rb, cam_w, cam_h)
-                if video is None and getattr(rb, "camera", None) is not None:
-                    video = FeedSender(rb.camera)  # a ROS 2 robot's camera images go to the OP on the video stream
-            else:
-                video = VideoSender(CameraFeed(camera, width=cam_w, height=cam_h, fps=sc.world.fps, quality=camera_quality))
+            # sim: the state frames (and a ROS 2 robot's own camera images); others: a camera worker
+            video = make_video(camera, sc, rb, cam_w, cam_h, camera_quality)
             if viewer:
                 rb.open_viewer()
         except (ValueError, BackendUnavailable) as e:

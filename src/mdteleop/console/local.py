@@ -10,16 +10,18 @@ processes on 127.0.0.1, each with its own real-time loop:
 
 A trial ends when the pointer device says so (0.5 s after the force returned to zero
 following a touch), on "New trial", when a setting changes, or at the trial's maximum
-duration; the next trial starts by itself with the current settings. Each new trial is a
-new OP session, so the TOP resets its simulated world (``RobotBackend.new_trial``) and
-forgets the last trial's model; the OP's automatic re-arm at the start of a trial is the
-operator's explicit action (they asked for the trial).
+duration; the next trial starts by itself with the current settings.
 
-Which processes a settings change restarts (:meth:`Settings.restarts`): the relay when the
-delay changes; the TOP (and with it the relay, which knows the TOP's port) when a setting
-the TOP's handshake compares (method, shift limit) or its world (object stiffness)
-changes. Once the OP proposes each session's configuration in the handshake, the TOP
-never needs a restart: :data:`TOP_KEYS` then becomes empty.
+The TOP stays up for all trials: it is started with no scenario flags, so each trial's OP
+proposes its whole configuration (method, shift limit, the object's stiffness, the prior,
+...) in its handshake (``rt.session``), and the TOP accepts it within its limits and
+resets its simulated world and station for it. A settings change restarts only the relay,
+and only when the round-trip delay changes (the delay is the network's, not the
+session's). The OP's automatic re-arm at the start of a trial is the operator's explicit
+action (they asked for the trial).
+
+Trials are numbered in the order they are listed: a trial that ends before a touch (a
+setting changed first, or nobody pressed) is not listed and its number is used by the next.
 """
 
 from __future__ import annotations
@@ -38,6 +40,7 @@ import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+from mdteleop.config import METHOD_LABELS, METHODS
 from mdteleop.console import feed as F
 from mdteleop.console.launch import result_summary
 
@@ -46,7 +49,6 @@ START_TIMEOUT_S = 90.0  # [s] a child must print its address within this (the fi
 TRIAL_MAX_S = 120.0  # [s] maximum duration of one trial
 TRIALS_KEPT = 50
 MAX_FAILURES = 3  # consecutive failed trials before the console stops starting new ones
-TOP_KEYS = ("method", "limit_cm", "stiffness_n_per_cm")  # settings the running TOP must match
 
 DELAYS_MS = (0.0, 50.0, 100.0, 200.0, 400.0, 1000.0)
 
@@ -74,8 +76,8 @@ class Settings:
             raise ValueError(f"unknown setting {sorted(unknown)[0]!r}")
         out = {}
         m = d.get("method", "mmt")
-        if m not in ("mmt", "mdt"):
-            raise ValueError(f"method {m!r} is not mmt or mdt")
+        if m not in METHODS:
+            raise ValueError(f"method {m!r} is not one of {', '.join(METHODS)}")
         out["method"] = m
         for k, (lo, hi) in cls.RANGES.items():
             v = d.get(k, getattr(cls, k))
@@ -85,13 +87,15 @@ class Settings:
         return cls(**out)
 
     def restarts(self, new: Settings) -> set[str]:
-        """The child processes a change from ``self`` to ``new`` restarts (``top``, ``relay``)."""
-        out = set()
-        if any(getattr(self, k) != getattr(new, k) for k in TOP_KEYS):
-            out |= {"top", "relay"}
-        if self.delay_ms != new.delay_ms:
-            out.add("relay")
-        return out
+        """The child processes a change from ``self`` to ``new`` restarts: the relay when the delay
+        changes; never the TOP (each trial negotiates its session with it)."""
+        return {"relay"} if self.delay_ms != new.delay_ms else set()
+
+    def label(self) -> str:
+        """One line for the status: method, delay, limit (displaced methods), object, prior."""
+        return (f"{METHOD_LABELS[self.method]}, Td {self.delay_ms:g} ms"
+                + (f", limit {self.limit_cm:g} cm" if self.method != "mmt" else "")
+                + f", object {self.stiffness_n_per_cm:g} N/cm, prior {self.prior_n_per_cm:g} N/cm")
 
     def scenario_flags(self) -> list[str]:
         return ["--method", self.method, "--limit", f"{self.limit_cm:g}cm", "--stiffness", f"{self.stiffness_n_per_cm:g}N/cm",
@@ -137,7 +141,7 @@ class LocalConsole:
     """The trial manager behind ``mdteleop console`` (the ``controller`` of the console server)."""
 
     def __init__(self, settings: Settings, *, workdir: Path, keep: bool, rate: str | None = None, fps: str | None = None,
-                 camera: str = "sim", quiet: bool = False, log=print) -> None:
+                 camera: str = "sim", top_args: tuple[str, ...] = (), quiet: bool = False, log=print) -> None:
         self.settings = settings
         self.workdir = Path(workdir)
         self.keep = keep
@@ -160,12 +164,15 @@ class LocalConsole:
         self._stop = asyncio.Event()
         self._why = ""
         self.failures = 0
+        self.top_starts = 0
+        self.attempts = 0
+        self._top_extra: list[str] = list(top_args)
 
     # ---- the page's controls
 
     def snapshot(self) -> dict:
         return {"settings": asdict(self.settings), "trials": self.trials[-TRIALS_KEPT:], "status": self.status,
-                "delays_ms": list(DELAYS_MS)}
+                "delays_ms": list(DELAYS_MS), "top_starts": self.top_starts}
 
     def apply_settings(self, d) -> None:
         new = Settings.checked(d)
@@ -231,10 +238,12 @@ class LocalConsole:
         if "top" in need or self.top is None:
             if self.top is not None:
                 await self.top.stop()
-            args = ["top", "--listen", "127.0.0.1:0", "--key", str(self.key), *s.scenario_flags(), "--camera", self.camera]
-            args += self._common()
+            # no scenario flags: every trial's OP proposes its session (rt.session); the TOP keeps its limits
+            args = ["top", "--listen", "127.0.0.1:0", "--key", str(self.key), "--camera", self.camera, *self._top_extra]
+            args += self._common()  # the same rate and frame rate on both sides
+            self.top_starts += 1
             if self.keep:
-                args += ["--log", str(self.workdir / f"top-{self.n + 1:03d}.mcap")]
+                args += ["--log", str(self.workdir / f"top-{self.top_starts:03d}.mcap")]
             self.top, m = await self._spawn("top", args, r"listening on 127\.0\.0\.1:(\d+)")
             self.top_port = int(m.group(1))
             need.add("relay")
@@ -277,7 +286,6 @@ class LocalConsole:
                     self.failures += 1
                     self._why = str(e)
                     self._set_status(f"error: {e}")
-                    self._running_settings = None
                     await asyncio.sleep(0.5)
         finally:
             for c in (self.op, self.relay, self.top):
@@ -287,8 +295,9 @@ class LocalConsole:
     async def _trial(self) -> None:
         await self._ensure()
         s = self.settings
-        self.n += 1
-        n = self.n
+        n = self.n + 1  # the number it is listed under (self.n: trials listed so far)
+        self.attempts += 1
+        a = self.attempts  # names its files (unlisted trials have files too, with --out)
         op_end, con_end = F.socket_pair()
         op_end.setblocking(True)
         op_end.set_inheritable(True)
@@ -296,19 +305,18 @@ class LocalConsole:
         args = ["op", "--connect", f"127.0.0.1:{self.relay_port}", "--key", str(self.key), "--device", "pointer",
                 "--console-feed-fd", str(op_end.fileno()), *s.scenario_flags(), "--duration", f"{TRIAL_MAX_S:g}s",
                 "--connect-timeout", "60s", "--quiet", *self._common()]
-        json_path = self.workdir / f"trial-{n:03d}.json"
+        json_path = self.workdir / f"trial-{a:03d}.json"
         args += ["--json", str(json_path)]
         if self.keep:
-            args += ["--log", str(self.workdir / f"op-{n:03d}.mcap")]
+            args += ["--log", str(self.workdir / f"op-{a:03d}.mcap")]
         self._restart.clear()
-        self._set_status(f"starting trial {n} ({s.method.upper()}, Td {s.delay_ms:g} ms)")
+        self._set_status(f"starting trial {n} ({METHOD_LABELS[s.method]}, Td {s.delay_ms:g} ms)")
         try:
             self.op, _ = await self._spawn("op", args, None, pass_fds=[op_end.fileno()])
         finally:
             op_end.close()
-        self._set_status(f"trial {n}: {s.method.upper()}, Td {s.delay_ms:g} ms"
-                         + (f", limit {s.limit_cm:g} cm" if s.method == "mdt" else "")
-                         + f", object {s.stiffness_n_per_cm:g} N/cm, prior {s.prior_n_per_cm:g} N/cm")
+        self._set_status(f"trial {n}: {s.label()}")
+        self.server.add_event("trial", f"trial {n}: {s.label()}")
         waiter = asyncio.ensure_future(self.op.proc.wait())
         restart = asyncio.ensure_future(self._restart.wait())
         await asyncio.wait({waiter, restart}, return_when=asyncio.FIRST_COMPLETED)
@@ -319,14 +327,16 @@ class LocalConsole:
         rc = self.op.proc.returncode
         await asyncio.sleep(0.05)  # the result message and the feed's end reach the server
         row = self._row(n, s, json_path, aborted, rc)
-        if row is not None:
+        if row is None:
+            self.server.add_event("note", "ended before a touch: not listed")
+        else:
+            self.n = n
             self.trials.append(row)
             self.trials = self.trials[-TRIALS_KEPT:]
         if not aborted and rc not in (0, 3):
             self.failures += 1
             self._why = self.op.last_error()
             self._set_status(f"trial {n} failed (exit {rc}): {self._why}")
-            self._running_settings = None  # restart the TOP and relay as well
         else:
             self.failures = 0
             self._publish()

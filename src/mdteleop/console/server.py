@@ -55,6 +55,8 @@ RATE_PER_S = 600.0  # page messages per second per tab (pointer <= 240 Hz, acks 
 RATE_BURST = 200.0
 FORCE_HISTORY_S = 6.0  # [s] of force samples kept for a tab that connects
 EVENTS_KEPT = 50
+BUILTIN_TYPES = frozenset({"ack", "ping", "stats", "take_control", "response", "pointer", "arm", "end_trial", "settings",
+                           "new_trial"})
 CONTROL_HEARTBEAT_S = 0.1  # [s] CONTROL message to the OP at least this often
 TOKEN_ENV = "MDTELEOP_CONSOLE_TOKEN"
 LOOPBACK_NAMES = ("127.0.0.1", "localhost", "::1", "[::1]")
@@ -312,6 +314,8 @@ class ConsoleServer:
         self.samples: deque = deque(maxlen=int(FORCE_HISTORY_S * 300))
         self.n_samples = 0
         self.events: deque = deque(maxlen=EVENTS_KEPT)
+        self._event_seq = 0
+        self._handlers: dict[str, tuple[Callable[[Client, dict], None], bool]] = {}
         self.result: dict | None = None
         self.feed_errors = 0
         self._control_sent = None
@@ -601,6 +605,15 @@ class ConsoleServer:
             elif self.on_response is not None:
                 self.on_response(c, view, answers)
             return
+        if kind in self._handlers and kind not in BUILTIN_TYPES:
+            handler, controller_only = self._handlers[kind]
+            if controller_only and not c.controller:
+                raise Refused("not_controller")
+            try:
+                handler(c, msg)
+            except ValueError:
+                raise Refused("bad_value") from None
+            return
         if kind not in ("pointer", "arm", "end_trial", "settings", "new_trial"):
             raise Refused("unknown_type")
         if not c.controller:
@@ -656,6 +669,31 @@ class ConsoleServer:
             self._feed_send(F.control_message(on))
 
     # ---- views
+
+    # ---- extension points (``mdteleop console``'s trial manager, study runners)
+
+    def add_event(self, kind: str, text: str, **extra) -> None:
+        """An event line in every page (and in the list a new page gets): numbered, so a page that
+        reconnects shows each line once."""
+        self._event_seq += 1
+        ev = {**extra, "kind": kind, "text": text, "seq": self._event_seq}
+        self.events.append(ev)
+        self.broadcast({"type": "event", **ev})
+
+    def add_route(self, method: str, path: str, handler) -> None:
+        """Serve ``handler`` (an aiohttp handler) at ``path`` (before :meth:`start`); it is behind the
+        same token and Host checks and security headers as the page."""
+        if path in ("/", "/ws") or path.startswith("/static/"):
+            raise ValueError(f"route {path!r} is the console's own")
+        self.app.router.add_route(method, path, handler)
+
+    def on_message(self, kind: str, handler: Callable[[Client, dict], None], *, controller_only: bool = True) -> None:
+        """Handle page messages of type ``kind`` with ``handler(client, msg)`` (validated by it: raising
+        ``ValueError`` or :class:`Refused` drops the message and counts it); the console's own types
+        cannot be replaced. Messages are rate-limited as every page message."""
+        if kind in BUILTIN_TYPES:
+            raise ValueError(f"page message type {kind!r} is the console's own")
+        self._handlers[kind] = (handler, controller_only)
 
     def show_view(self, c: Client, view: dict | None) -> None:
         """Show ``view`` (see :func:`check_view`) to tab ``c``, or hide it (None)."""
@@ -748,8 +786,8 @@ class ConsoleServer:
                     self.broadcast({"type": "config", "config": self.feed_info})
                 elif kind == F.T_EVENT:
                     ev = json.loads(data[1:])
-                    self.events.append(ev)
-                    self.broadcast({"type": "event", **ev})
+                    self.add_event(str(ev.get("kind", "")), str(ev.get("text", "")), **{
+                        k: v for k, v in ev.items() if k not in ("kind", "text", "seq")})
                 elif kind == F.T_RESULT:
                     self.result = json.loads(data[1:])
                     self.broadcast({"type": "result", "result": self.result})
@@ -788,7 +826,7 @@ class ConsoleServer:
 
 
 def _image_info(payload: bytes) -> dict | None:
-    from mdteleop.rt.cameras import decode_image_header
+    from mdteleop.rt.camera_feed import decode_image_header
 
     try:
         return decode_image_header(payload)

@@ -5,7 +5,7 @@ force/torque sensor, four distance sensors on the tool, a table and a soft objec
 tiltable plane or the liver with its stiffness areas) (``scene``, MJCF in ``assets``);
 operational-space control of the TOP station's force (``control``); the world with the
 built-in world's interface (``world``); the ``top --robot mujoco`` back-end (``robot``);
-rendered, JPEG-encoded camera frames from a child process (``camera``, ``render_worker``).
+rendered, JPEG-encoded camera frames from the TOP's camera worker process (``camera``).
 
 Nothing here is imported unless selected (``simulate --world mujoco``, ``top --robot
 mujoco``, ``top --camera mujoco``): :func:`require` imports MuJoCo, or raises

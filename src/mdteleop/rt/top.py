@@ -121,9 +121,8 @@ class TopRuntime:
     the per-tick topics (trace, commands, telemetry, video); model updates and events are
     always logged. ``arm_window_s`` [s] see the module docstring. ``once``: stop after the
     first OP session has ended and the station is in safe stop. ``clock`` the link clock.
-    ``video`` a camera's image sender (:class:`~mdteleop.rt.cameras.VideoSender`, image frames of a
-    camera worker paced a few VIDEO datagrams per tick, or :class:`~mdteleop.rt.camera_feed.VideoSender`
-    for MuJoCo's renderer and ROS 2 images); None: state frames only.
+    ``video`` a camera's image sender (:class:`~mdteleop.rt.camera_feed.VideoSender`: the images of a
+    camera worker or of a ROS 2 robot, paced a few VIDEO datagrams per tick); None: state frames only.
     """
 
     def __init__(

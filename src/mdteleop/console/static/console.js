@@ -97,6 +97,7 @@ function onJson(m) {
       setConfig(m.config);
       forceT = []; forceF = []; lastForceT = -Infinity;
       if (m.force) addForce(m.force);
+      $("events").innerHTML = ""; mdt.events = []; lastEventSeq = 0;
       (m.events || []).forEach(addEvent);
       if (m.local) setLocal(m.local);
       if (m.result) mdt.result = m.result;
@@ -134,6 +135,8 @@ function onImage(buf) {
   }).catch(() => send({ type: "ack", img: head.id }));
 }
 
+const METHOD_LABEL = { mmt: "MMT", mdt: "MDT", "mdt-dt": "MDT-DT" };
+
 function setConfig(cfg) {
   mdt.config = cfg;
   mdt.state = null;  // a new OP: what the last one said no longer holds
@@ -142,17 +145,24 @@ function setConfig(cfg) {
   if (scene) scene.setWorld(cfg.world, cfg.start_m);
   drawnVideoSeq = null;
   const mb = $("method");
-  mb.textContent = cfg.method === "mdt" ? `MDT · ${(cfg.limit_m * 100).toFixed(0)} cm` : "MMT";
+  const label = METHOD_LABEL[cfg.method] || cfg.method;
+  mb.textContent = cfg.method !== "mmt" ? `${label} · ${(cfg.limit_m * 100).toFixed(0)} cm` : label;
   mb.className = "badge " + cfg.method;
-  $("sigmalimit").innerHTML = cfg.method === "mdt" ? `x<sub>limit</sub> ${(cfg.limit_m * 100).toFixed(1)} cm` : "MMT: no shift";
+  $("sigmalimit").innerHTML = cfg.method !== "mmt" ? `x<sub>limit</sub> ${(cfg.limit_m * 100).toFixed(1)} cm` : "MMT: no shift";
   $("hint").hidden = cfg.device !== "pointer";
   $("video").style.cursor = cfg.device === "pointer" ? "" : "default";
 }
 
+let lastEventSeq = 0;
 function addEvent(ev) {
+  if (ev.seq !== undefined) {
+    if (ev.seq <= lastEventSeq) return;  // shown already (a reconnect's list overlaps the live ones)
+    lastEventSeq = ev.seq;
+  }
   const li = document.createElement("li");
   li.textContent = ev.text;
   if (/stop|stale|error|fault|refused|lost/.test(ev.kind || "")) li.className = "bad";
+  else if (ev.kind === "trial") li.className = "trial";
   const ol = $("events");
   ol.insertBefore(li, ol.firstChild);
   while (ol.children.length > 30) ol.removeChild(ol.lastChild);
@@ -207,11 +217,14 @@ function frame() {
     scene.update(s.video);
     if (!mdt.imageMode && s.video.seq > 0 && s.video.t_op_recv_wall) {
       recordPaint("state", s.video.seq, tPaint, s.video.t_capture_wall ? s.video.t_capture_wall * 1e3 : null,
-        s.video.t_op_recv_wall * 1e3, null, { t_send: s.t_send_wall * 1e3, t_page_recv: s.t_page_recv });
+        s.video.t_op_recv_wall * 1e3, null,
+        { t_feed: s.t_feed_wall ? s.t_feed_wall * 1e3 : null, t_send: s.t_send_wall * 1e3, t_page_recv: s.t_page_recv });
     }
   }
   if (scene && !mdt.imageMode) {
     const ms = scene.render();
+    const last = mdt.paints[mdt.paints.length - 1];
+    if (last && last.t_paint === tPaint) last.t_drawn = serverNowMs();  // the draw calls are issued
     mdt.sceneContact = scene.contact;
     if (ms) { mdt.renderMs.push(ms); if (mdt.renderMs.length > 120) mdt.renderMs.shift(); }
   }
@@ -492,7 +505,7 @@ function setLocal(loc) {
     sel.value = String(s[key]);
     sel.disabled = mdt.role !== "controller";
   }
-  $("set-limit").disabled = mdt.role !== "controller" || s.method !== "mdt";
+  $("set-limit").disabled = mdt.role !== "controller" || s.method === "mmt";
   $("newtrial").disabled = mdt.role !== "controller";
   document.querySelectorAll("#seg-method button").forEach((b) => (b.disabled = mdt.role !== "controller"));
   $("localstatus").textContent = loc.status || "";
@@ -503,7 +516,7 @@ function setLocal(loc) {
     if (!t.completed) tr.className = "aborted";
     else if (i === 0) tr.className = "newest";
     const m = t.metrics || {};
-    const cells = [t.n, t.method.toUpperCase(), `${t.delay_ms} ms`, t.method === "mdt" ? `${t.limit_cm} cm` : "—",
+    const cells = [t.n, METHOD_LABEL[t.method] || t.method, `${t.delay_ms} ms`, t.method !== "mmt" ? `${t.limit_cm} cm` : "—",
       `${t.stiffness_n_per_cm} N/cm`, `${t.prior_n_per_cm} N/cm`,
       m.asynchrony_s === undefined ? (t.completed ? "no touch" : t.note || "aborted") : `${(m.asynchrony_s * 1e3).toFixed(0)} ms`,
       m.model_jump_n === undefined ? "" : `${m.model_jump_n.toFixed(2)} N`,

@@ -193,7 +193,7 @@ def test_extension_routes_messages_and_numbered_events():
     from aiohttp import web
 
     async def go():
-        srv, op, base = await _server()
+        srv = ConsoleServer("sekrit-token", bind_console("127.0.0.1", 0))
         got = []
 
         async def study(request):
@@ -210,7 +210,12 @@ def test_extension_routes_messages_and_numbered_events():
         with pytest.raises(ValueError):
             srv.add_route("GET", "/ws", study)
         srv.on_message("rating", on_rating)
-        srv.add_route("GET", "/study", study)
+        srv.add_route("GET", "/study", study)  # before start: the routes are fixed then
+        await srv.start()
+        op, con = F.socket_pair()
+        srv.attach_feed(con)
+        op.send(F.encode_json(F.T_HELLO, HELLO))
+        base = f"http://127.0.0.1:{srv.port}"
         try:
             async with aiohttp.ClientSession(cookie_jar=aiohttp.CookieJar(unsafe=True)) as s:
                 async with s.get(f"{base}/study") as r:

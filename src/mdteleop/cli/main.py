@@ -340,7 +340,7 @@ def _register_optional() -> None:
     """Sub-commands of the other layers, when present."""
     import importlib
 
-    for mod in ("mdteleop.cli.experiment_cmds", "mdteleop.cli.net_cmds"):
+    for mod in ("mdteleop.cli.experiment_cmds", "mdteleop.cli.net_cmds", "mdteleop.cli.console_cmds"):
         try:
             m = importlib.import_module(mod)
         except ModuleNotFoundError as e:
@@ -389,8 +389,13 @@ def main() -> None:
 
     cmd = _command_name(sys.argv[1:])
     _startup_signals()
+    args = sys.argv[1:]
+    if "--console" in args:
+        from mdteleop.cli.net_cmds import optional_values
+
+        args = optional_values(args)
     try:
-        rc = app(standalone_mode=False)
+        rc = app(args=args, standalone_mode=False)
     except cx.NoArgsIsHelpError as e:  # bare 'mdteleop' or a group without a command
         typer.echo(e.ctx.get_help() if e.ctx is not None else str(e), err=True)
         sys.exit(2)

@@ -201,10 +201,13 @@ def top_cmd(
     robot: str = typer.Option("sim", help="robot back-end: 'sim', 'mujoco' (the arm, sensors and object in MuJoCo: "
                               "pip install -e '.[mujoco]'), 'ros2' (a ROS 2 robot over DDS, topics in the [ros2] table "
                               "of --config: pip install -e '.[ros2]') or package.module:Class"),
-    camera: str = typer.Option("sim", help="camera: 'sim' (frame records only) or 'mujoco' (rendered JPEG images of the "
-                               "MuJoCo scene at the scenario's frame rate; needs --robot mujoco); with --robot ros2 the "
-                               "robot's CompressedImage topic is the camera"),
-    camera_size: str = typer.Option("640x480", help="camera image size WIDTHxHEIGHT, each side 16..1920 px"),
+    camera: str = typer.Option("sim", help="video for the operator console: 'sim' (state frames, drawn in 3D), 'pattern' "
+                               "(synthetic JPEG frames carrying their number and capture time), 'mujoco' (rendered "
+                               "images of the MuJoCo scene; needs --robot mujoco), 'opencv:N' or package.module:Class "
+                               "(a CameraBackend); frame rate: --fps; with --robot ros2 the robot's CompressedImage "
+                               "topic is the camera"),
+    camera_size: str = typer.Option("640x480", help="image frame size WIDTHxHEIGHT, each side 16..1920 px"),
+    camera_quality: int = typer.Option(75, help="JPEG quality of image frames, 1..100"),
     viewer: bool = typer.Option(False, help="open MuJoCo's passive viewer (--robot mujoco, needs a display)"),
     foxglove: bool = typer.Option(False, "--foxglove", help="live view for the Foxglove app at --foxglove-address"),
     foxglove_address: Optional[str] = typer.Option(None, help="HOST:PORT of the live view (default 127.0.0.1:8765; "
@@ -245,6 +248,7 @@ def top_cmd(
     Each operator session proposes its scenario; the TOP accepts it within its limits (--max-force,
     --max-velocity, --workspace, --methods) and the values given to it with scenario flags, and
     restarts its simulated world from it. Without scenario flags every OP chooses its own."""
+    from mdteleop.rt.cameras import check_camera_spec
     from mdteleop.rt.common import Reporter
     from mdteleop.rt.devices import BackendUnavailable
     from mdteleop.rt.robots import make_robot
@@ -262,14 +266,15 @@ def top_cmd(
             raise _Bad(f"--method {pinned['op.method']} is not among --methods {','.join(limits.methods)}")
         addr = _address(listen, "--listen")
         serve_s = _positive(duration, "time", "--duration")
-        from mdteleop.rt.camera_feed import VideoSender, make_video, parse_size
+        from mdteleop.rt.camera_feed import make_video, parse_size
 
         try:
             cam_w, cam_h = parse_size(camera_size)
-        except ValueError as e:
+            check_camera_spec(camera)
+            if not 1 <= camera_quality <= 100:
+                raise ValueError(f"--camera-quality {camera_quality} not in 1..100")
+        except (ValueError, BackendUnavailable) as e:
             raise _Bad(str(e)) from None
-        if camera not in ("sim", "mujoco"):
-            raise _Bad(f"--camera {camera!r} is not one of sim, mujoco")
         if camera == "mujoco" and robot != "mujoco":
             raise _Bad(f"--camera mujoco renders the MuJoCo scene: it needs --robot mujoco (got --robot {robot})")
         if viewer and robot != "mujoco":
@@ -290,12 +295,15 @@ def top_cmd(
                 rb, silent = make_ros2_robot(sc, config, Reporter("top", quiet=quiet).line)
             else:
                 rb = make_robot(robot, sc)
-            video = make_video(camera, sc, rb, cam_w, cam_h)
-            if video is None and getattr(rb, "camera", None) is not None:
-                video = VideoSender(rb.camera)  # a ROS 2 robot's camera images go to the OP on the video stream
+        except (ValueError, BackendUnavailable) as e:
+            raise _Bad(str(e)) from None
+        try:
+            # sim: the state frames (and a ROS 2 robot's own camera images); others: a camera worker
+            video = make_video(camera, sc, rb, cam_w, cam_h, camera_quality)
             if viewer:
                 rb.open_viewer()
         except (ValueError, BackendUnavailable) as e:
+            rb.close()
             raise _Bad(str(e)) from None
         lg = _open_log(log, "top", sc, psk, {"listen": f"{addr[0]}:{addr[1]}", "robot": robot, "camera": camera},
                        _log_queue(log_queue))
@@ -327,6 +335,10 @@ def top_cmd(
             raise _Bad(str(e.strerror or e)) from None
     except _Bad as e:
         _fail(str(e))
+    if video is not None:
+        proc = getattr(video.camera, "proc", None)
+        reporter.line(f"camera {camera}: {cam_w}x{cam_h} JPEG q{camera_quality} at {sc.world.fps:g} fps"
+                      + (f" (worker pid {proc.pid})" if proc is not None else ""))
     reporter.line(f"{rt.describe()}; {key_line(psk)}")
     if hasattr(lg, "view"):
         reporter.line(f"foxglove live view at {lg.view.url}")
@@ -343,7 +355,7 @@ def top_cmd(
             "endpoint_rejected_malformed", "link_unknown_session", "link_off_path", "link_path_migrations")))
         if "log_dropped" in snap:
             reporter.line(f"log: {snap['log_messages']} messages, {snap['log_dropped']} dropped, writer {snap['log_writer']}")
-        if video is not None:
+        if video is not None and hasattr(video.camera, "stats"):
             cam = {**video.counters(), **{f"camera_{k}": v for k, v in video.camera.stats().items()}}
             reporter.line("camera: " + ", ".join(f"{k}={v}" for k, v in cam.items()))
     finally:
@@ -363,7 +375,17 @@ def op_cmd(
     foxglove: bool = typer.Option(False, "--foxglove", help="live view for the Foxglove app at --foxglove-address"),
     foxglove_address: Optional[str] = typer.Option(None, help="HOST:PORT of the live view (default 127.0.0.1:8765; "
                                                    "implies --foxglove)"),
-    device: str = typer.Option("sim", help="haptic device: sim, forcedimension, openhaptics or package.module:Class"),
+    device: str = typer.Option("sim", help="haptic device: sim, pointer (the console page's pointer and arrow keys; "
+                               "needs --console), forcedimension, openhaptics or package.module:Class"),
+    console: Optional[str] = typer.Option(None, "--console", help="serve the operator console in the browser at "
+                                          "[HOST][:PORT] (default 127.0.0.1, a free port; the URL with its token is "
+                                          "printed); '--console' alone takes the default"),
+    console_remote: bool = typer.Option(False, "--console-remote", help="allow --console on a non-loopback address "
+                                        "(anyone who reaches it with the token can drive the OP)"),
+    console_feed_fd: Optional[int] = typer.Option(None, "--console-feed-fd", hidden=True,
+                                                  help="feed socket inherited from 'mdteleop console'"),
+    force_limit: Optional[str] = typer.Option(None, help="force limit line of the console (default 4 N, the paper's "
+                                              "Experiment B)"),
     auto_rearm: bool = typer.Option(False, help="the simulated operator re-arms the TOP by itself after a safe stop once "
                                     "the link is fresh (for unattended experiments; off by default)"),
     connect_timeout: Optional[str] = typer.Option(None, help="give up when the TOP has not answered and armed in this "
@@ -399,6 +421,8 @@ def op_cmd(
     from mdteleop.rt.devices import BackendUnavailable, make_device
     from mdteleop.rt.op import OpRuntime
 
+    con = None  # (feed, console process or None, url or None)
+
     try:
         psk = _key(key)
         sc = _scenario(config, dict(method=method, limit=limit, velocity=velocity, k_init=k_init, stiffness=stiffness, fps=fps,
@@ -417,10 +441,20 @@ def op_cmd(
                 raise _Bad(str(e)) from None
             if log is not None and Path(log).resolve() == Path(json_path).resolve():
                 raise _Bad(f"--log and --json name the same file {str(json_path)!r}")
+        flimit = _positive(force_limit, "force", "--force-limit")
+        if device == "pointer" and console is None and console_feed_fd is None:
+            raise _Bad("--device pointer needs --console (the console page is the pointer)")
         try:
             dev = make_device(device, sc)
         except (ValueError, BackendUnavailable) as e:
             raise _Bad(str(e)) from None
+        try:
+            con = _start_console(console, console_remote, console_feed_fd, sc, device, 4.0 if flimit is None else flimit)
+        except _Bad:
+            dev.close()
+            raise
+        if device == "pointer":
+            dev.attach(con[0])
         lg = _open_log(log, "op", sc, psk, {"connect": f"{addr[0]}:{addr[1]}", "device": device}, _log_queue(log_queue))
         try:
             from mdteleop.cli.ros2_cmds import open_view
@@ -430,17 +464,29 @@ def op_cmd(
             _discard_log(lg)
             dev.close()
             raise
-        reporter = Reporter("op", lg, quiet=quiet)
+        if con is not None:
+            from mdteleop.console.feed import ConsoleReporter
+
+            reporter = ConsoleReporter("op", lg, con[0], quiet=quiet)
+        else:
+            reporter = Reporter("op", lg, quiet=quiet)
         try:
             rt = OpRuntime(sc, psk, addr, bind=bind_addr, device=dev, log=lg, reporter=reporter, log_rate_hz=lrate,
-                           auto_rearm=auto_rearm, connect_timeout_s=timeout or 10.0, max_delay_s=mdelay or 4.0)
+                           auto_rearm=auto_rearm, connect_timeout_s=timeout or 10.0, max_delay_s=mdelay or 4.0,
+                           console=None if con is None else con[0])
         except (OSError, ValueError) as e:
             _discard_log(lg)
             dev.close()
+            _stop_console(con)
             raise _Bad(str(getattr(e, "strerror", None) or e)) from None
     except _Bad as e:
         _fail(str(e))
     reporter.line(rt.describe())
+    if con is not None and con[2] is not None:
+        reporter.line(f"console: {con[2]}")
+        if console_remote:
+            reporter.line("warning: the console listens on a non-loopback address: anyone who reaches it with the "
+                          "token can drive the OP")
     if hasattr(lg, "view"):
         reporter.line(f"foxglove live view at {lg.view.url}")
     code = 0
@@ -448,6 +494,10 @@ def op_cmd(
         stats = rt.run(realtime=realtime)
         payload = rt.result(stats)
         rt.write_final(payload)
+        if con is not None:
+            from mdteleop.console.launch import result_summary
+
+            con[0].result(result_summary(payload))
         if json_path is not None:
             try:
                 write_json_atomic(json_path, payload)
@@ -479,10 +529,52 @@ def op_cmd(
             code = 3
     finally:
         rt.close()
+        _stop_console(con)
         if lg is not None:
             lg.close()
     if code:
         raise typer.Exit(code)
+
+
+def _start_console(address, remote: bool, feed_fd, sc, device: str, force_limit_n: float):
+    """(feed, console process, url) for ``op --console``; (feed, None, None) for an inherited feed; None without."""
+    from mdteleop.console import feed as F
+    from mdteleop.console.launch import ConsoleProcess, op_hello, open_feed, require_server_library
+
+    if address is None and feed_fd is None:
+        return None
+    if address is not None and feed_fd is not None:
+        raise _Bad("--console and --console-feed-fd exclude each other")
+    proc = url = None
+    if feed_fd is not None:
+        try:
+            feed = open_feed(feed_fd)
+        except ValueError as e:
+            raise _Bad(str(e)) from None
+    else:
+        from mdteleop.console.server import ConsoleAddressError, bind_console, console_url, new_token, parse_console_address
+
+        try:
+            require_server_library()
+            host, port = parse_console_address(address)
+            lsock = bind_console(host, port, allow_remote=remote)
+        except (ImportError, ConsoleAddressError) as e:
+            raise _Bad(str(e)) from None
+        token = new_token()
+        url = console_url(lsock, token)
+        op_end, con_end = F.socket_pair()
+        proc = ConsoleProcess(lsock, con_end, token, force_limit_n=force_limit_n, allow_remote=remote)
+        feed = F.OpConsoleFeed(op_end)
+    feed.hello(op_hello(sc, device, force_limit_n))
+    return feed, proc, url
+
+
+def _stop_console(con) -> None:
+    if con is None:
+        return
+    con[0].close()
+    if con[1] is not None:
+        con[1].close()
 
 
 def relay_cmd(
@@ -572,6 +664,21 @@ def summarize_cmd(
         typer.echo(json.dumps(clean_json(d), indent=2, sort_keys=True))
     else:
         typer.echo(format_summary(d, max_events=max_events))
+
+
+OPTIONAL_VALUE = {"--console": "auto"}  # options whose value may be left out ('op --console')
+
+
+def optional_values(args: list[str]) -> list[str]:
+    """``--console`` without a value (last, or followed by another option) becomes ``--console=auto``:
+    click has no options with an optional value."""
+    out = []
+    for i, a in enumerate(args):
+        if a in OPTIONAL_VALUE and (i + 1 == len(args) or args[i + 1].startswith("-")):
+            out.append(f"{a}={OPTIONAL_VALUE[a]}")
+        else:
+            out.append(a)
+    return out
 
 
 def register(app: typer.Typer) -> None:

@@ -131,8 +131,8 @@ class TopRuntime:
     the per-tick topics (trace, commands, telemetry, video); model updates and events are
     always logged. ``arm_window_s`` [s] see the module docstring. ``once``: stop after the
     first OP session has ended and the station is in safe stop. ``clock`` the link clock.
-    ``video`` a :class:`~mdteleop.rt.camera_feed.VideoSender` (image frames of a camera,
-    rendered outside this process's loop; None: the frame records only).
+    ``video`` a camera's image sender (:class:`~mdteleop.rt.camera_feed.VideoSender`: the images of a
+    camera worker or of a ROS 2 robot, paced a few VIDEO datagrams per tick); None: state frames only.
     """
 
     def __init__(

@@ -340,7 +340,8 @@ def _register_optional() -> None:
     """Sub-commands of the other layers, when present."""
     import importlib
 
-    for mod in ("mdteleop.cli.experiment_cmds", "mdteleop.cli.net_cmds", "mdteleop.cli.console_cmds"):
+    for mod in ("mdteleop.cli.experiment_cmds", "mdteleop.cli.net_cmds", "mdteleop.cli.console_cmds",
+                "mdteleop.cli.study_cmds"):
         try:
             m = importlib.import_module(mod)
         except ModuleNotFoundError as e:

@@ -243,3 +243,28 @@ def compromise_table(
 def _paper_limit(delay_s: float) -> float:
     limit = for_delay(PAPER_COMPROMISE_LIMITS_M, delay_s)
     return math.nan if limit is None else limit
+
+
+RATING_LABELS: dict[int, str] = {
+    1: "completely distorted (unnatural)",
+    2: "disturbing",
+    3: "slightly disturbing",
+    4: "perceptible degradation",
+    5: "no difference with the reference case (natural)",
+}
+"""The paper's five naturalness labels (§4.1.1)."""
+
+RATING_COST_EDGES: tuple[float, ...] = (0.5, 2.0, 4.0, 8.0)
+"""Cost [threshold units] at which the simulated rating drops below 5, 4, 3 and 2."""
+
+
+def rating_from_cost(cost: float) -> int:
+    """The simulated operator's 1-5 naturalness rating of a round with perceptual ``cost``
+    (threshold units, :func:`trial_costs`): 5 below half a threshold (nothing noticed), then
+    one step down per doubling of the cost from 2 thresholds (4: below 2, 3: below 4, 2: below
+    8, 1 beyond); NaN (no contact) rates 1. A modelling choice, not a measurement: it maps the
+    JND scale to the paper's labels (:data:`RATING_LABELS`) monotonically: a lower cost never
+    rates worse."""
+    if not math.isfinite(cost):
+        return 1
+    return 5 - sum(1 for edge in RATING_COST_EDGES if cost >= edge)

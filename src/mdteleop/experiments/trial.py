@@ -251,12 +251,17 @@ def scenario_for(cfg: Mapping[str, Any]) -> tuple[Scenario, dict[str, float]]:
     return scenario, used
 
 
-def run_condition(cfg: Mapping[str, Any]) -> dict[str, Any]:
-    """Run the trial of one Experiment-A or -B condition; flat metrics (SI)."""
+def run_condition(cfg: Mapping[str, Any], keep=None) -> dict[str, Any]:
+    """Run the trial of one Experiment-A or -B condition; flat metrics (SI).
+
+    ``keep``: called with the :class:`~mdteleop.sim.runner.TrialResult`, its time series
+    recorded (the study's dry run logs it); None records nothing."""
     from mdteleop.sim.runner import run_trial
 
     scenario, used = scenario_for(cfg)
-    result = run_trial(scenario, record=False)
+    result = run_trial(scenario, record=keep is not None)
+    if keep is not None:
+        keep(result)
     n_areas = len(scenario.world.areas)
     return {**flatten_metrics(result.metrics, n_areas, scenario.operator.task), **used}
 

@@ -285,7 +285,8 @@ class ConsoleServer:
     """
 
     def __init__(self, token: str, sock: socket.socket, *, allow_remote: bool = False, force_limit_n: float = 4.0,
-                 controller=None, intro: bool = False, on_feed_closed: Callable[[], None] | None = None) -> None:
+                 controller=None, intro: bool = False, on_feed_closed: Callable[[], None] | None = None,
+                 study: bool = False) -> None:
         if not token:
             raise ValueError("empty console token")
         self.token = token
@@ -297,6 +298,7 @@ class ConsoleServer:
         self.force_limit_n = float(force_limit_n)
         self.controller = controller
         self.intro = intro
+        self.study = study  # the page of a user study: no method, settings or model shown (mdteleop.study.live)
         self.on_feed_closed = on_feed_closed
         self.cookie = f"mdteleop_console_{self.port}"
         self.clients: dict[int, Client] = {}
@@ -426,7 +428,7 @@ class ConsoleServer:
             "t_wall": time.time(), "events": list(self.events)[-10:],
             "force": self._samples_since(c, history=True),
             "local": self.controller.snapshot() if self.controller is not None else None,
-            "result": self.result,
+            "result": self.result, "study": self.study,
         }
 
     def _samples_since(self, c: Client, history: bool = False) -> list:

@@ -38,7 +38,9 @@ How browser input (60-240 Hz, irregular) becomes a 1 kHz signal:
 
 End of a trial (:attr:`done`): the operator's "end trial" request from the page, or, with
 ``end_after_release_s`` set, that long after the force returned to zero following a touch
-(one approach-press-release per trial, like Experiment A and ``simulate``).
+(one approach-press-release per trial, like Experiment A and ``simulate``; with the liver
+task, ``operator.task == 'liver'``, after as many touches as the object has areas, like
+Experiment B's "touch all three areas").
 """
 
 from __future__ import annotations
@@ -106,6 +108,8 @@ class PointerDevice(HapticDevice):
         self._touched = False
         self._free_ticks = 0
         self._done = False
+        self.touches_to_end = len(sc.world.areas) if sc.operator.task == "liver" else 1
+        self.touches = 0  # touches ended (force back to zero for end_after_release_s)
         self.released_ticks = 0  # ticks the handle spent released (page gone)
 
     def attach(self, feed) -> None:
@@ -161,7 +165,10 @@ class PointerDevice(HapticDevice):
         elif self._touched and self.end_after_release_s is not None:
             self._free_ticks += 1
             if self._free_ticks * self.dt_s >= self.end_after_release_s:
-                self._done = True
+                self.touches += 1
+                self._touched = False
+                if self.touches >= self.touches_to_end:
+                    self._done = True
 
     def start(self, t_s: float) -> None:
         self._started = True

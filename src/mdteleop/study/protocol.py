@@ -178,7 +178,7 @@ def _choice(name: str, labels: Mapping[Any, str], prompt: str | None = None) -> 
     b = {"kind": "choice", "name": name, "options": [{"value": v, "label": f"{v} - {t}" if isinstance(v, int) else t}
                                                      for v, t in labels.items()]}
     if prompt:
-        b["prompt"] = prompt
+        b["label"] = prompt
     return b
 
 
@@ -279,8 +279,8 @@ def preference_view(s: int, first: dict, second: dict) -> dict:
 def end_view(experiment: str) -> dict:
     return {"id": "end", "title": "Thank you",
             "blocks": [_text("The study is complete. Thank you for taking part."),
-                       {"kind": "textarea", "name": "comment", "max_chars": TEXT_MAX_CHARS,
-                        "prompt": "Anything you want to tell us (optional)"}], "submit": "Finish"}
+                       _text(f"Anything you want to tell us (optional, at most {TEXT_MAX_CHARS} characters):"),
+                       {"kind": "textarea", "name": "comment", "max_chars": TEXT_MAX_CHARS}], "submit": "Finish"}
 
 
 # ---------------------------------------------------------------- the simulated participant

@@ -61,6 +61,7 @@ function connect() {
 function send(obj) {
   if (ws && ws.readyState === 1) { ws.send(JSON.stringify(obj)); mdt.sent++; }
 }
+mdt.send = send;  // for page extensions (study.js)
 
 function nowWallMs() { return performance.timeOrigin + performance.now(); }
 function serverNowMs() { return nowWallMs() + mdt.offsetMs; }
@@ -109,8 +110,13 @@ function onJson(m) {
     case "pong": onPong(m); break;
     case "local": setLocal(m.local); break;
     case "view": showView(m.view); break;
-    case "op_ended": mdt.opEnded = mdt.mode === "op"; if (mdt.opEnded) showMessage("The operator station has ended."); break;
+    case "op_ended":
+      mdt.opEnded = mdt.mode === "op" && !mdt.study;
+      if (mdt.opEnded) showMessage("The operator station has ended.");
+      break;
   }
+  if (m.type === "hello") mdt.study = !!m.study;
+  if (window.mdtExtension) window.mdtExtension(m);  // page extensions (study.js) see every message
 }
 
 function onImage(buf) {

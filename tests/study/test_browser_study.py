@@ -175,8 +175,12 @@ def test_a_scripted_participant_completes_a_shortened_study(browser, tmp_path, e
         ctx.close()
     finally:
         if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+            proc.terminate()
+            try:
+                proc.wait(20)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
     beh = out / "sub-P1" / "beh"
     rows = _validate(beh, experiment)
     main = [r for r in rows if r["phase"] == "main" and r["status"] == "completed"]

@@ -37,6 +37,9 @@ def _run(experiment: str, participant: str, out: Path, device: str, local: bool,
 
     if seed < 0:
         _fail(f"--seed {seed}: must be >= 0")
+    for flag, v in (("--rounds", rounds), ("--sessions", sessions)):
+        if v is not None and v < 1:
+            _fail(f"{flag} {v}: must be >= 1")
     if connect is not None and local:
         _fail("--local and --connect exclude each other (--local is the default; give one)")
     live = device != "sim" or connect is not None
@@ -69,14 +72,18 @@ def _run(experiment: str, participant: str, out: Path, device: str, local: bool,
     import json
 
     plan = json.loads(sd.plan_path.read_text())
-    from mdteleop.study.protocol import SimParticipant, run_study
+    from mdteleop.study.protocol import SimParticipant, StudyStopped, run_study
 
     t0 = time.monotonic()
     say = (lambda *_: None) if quiet else (lambda m: typer.echo(m, err=True))
-    if not live:
-        counts = asyncio.run(run_study(sd, plan, SimParticipant(), log=say))
-    else:
-        counts = L.run_live(sd, plan, check, open_browser=open_browser, log=say, rate=rate)
+    try:
+        if not live:
+            counts = asyncio.run(run_study(sd, plan, SimParticipant(), log=say))
+        else:
+            counts = L.run_live(sd, plan, check, open_browser=open_browser, log=say, rate=rate)
+    except StudyStopped as e:
+        typer.echo(f"study {experiment}: {e}", err=True)
+        raise typer.Exit(3) from None
     dt = time.monotonic() - t0
     if not quiet:
         n = len(plan["rounds"])

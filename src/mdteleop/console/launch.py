@@ -31,8 +31,8 @@ def op_hello(sc: Scenario, device: str, force_limit_n: float) -> dict:
     w = sc.world
     return {
         "station": "op", "software": f"mdteleop {__version__}", "device": device,
-        "method": sc.op.method, "limit_m": sc.op.limit_m if sc.op.method == "mdt" else 0.0,
-        "include_dt": sc.op.include_dt, "margin_s": sc.op.margin_s, "measuring_time_s": sc.top.measuring_time_s,
+        "method": sc.op.method, "limit_m": sc.op.limit_m if sc.op.method != "mmt" else 0.0,
+        "include_dt": sc.op.method == "mdt-dt", "margin_s": sc.op.margin_s, "measuring_time_s": sc.top.measuring_time_s,
         "rate_hz": sc.rate_hz, "fps": w.fps, "f_max_n": w.device_f_max_n, "force_limit_n": force_limit_n,
         "workspace_m": w.device_workspace_m, "start_m": list(start), "task": sc.operator.task,
         "world": {"normal": list(w.normal), "offset_m": w.offset_m, "area_width_m": w.area_width_m,

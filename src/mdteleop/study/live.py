@@ -120,10 +120,22 @@ def live_metrics(metrics: dict, experiment: str) -> dict:
         m[k] = bool(m.get(k) or False)
     for k in COUNT_METRICS:
         m[k] = int(m.get(k) or 0)
+    m["packets"] = {stream: {k: (v or 0) for k, v in (counts or {}).items()}
+                    for stream, counts in (m.get("packets") or {}).items()}
     n = 1 if experiment == "a" else 3
     touches = m.get("touches") or []
     m["touches"] = touches[: (1 if experiment == "a" else n)]
     return flatten_metrics(m, n, "press" if experiment == "a" else "liver")
+
+
+def _die_with_parent() -> None:
+    """In a child before exec: SIGTERM when the study process dies, even by SIGKILL (Linux)."""
+    try:
+        import ctypes
+
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
 
 
 class Child:
@@ -210,7 +222,8 @@ class LiveParticipant:
         fh = open(log, "ab")
         start = log.stat().st_size
         proc = await asyncio.create_subprocess_exec(*CLI, *args, stdin=asyncio.subprocess.DEVNULL, stdout=fh, stderr=fh,
-                                                    pass_fds=tuple(pass_fds), env=dict(os.environ, PYTHONUNBUFFERED="1"))
+                                                    pass_fds=tuple(pass_fds), env=dict(os.environ, PYTHONUNBUFFERED="1"),
+                                                    preexec_fn=_die_with_parent)
         fh.close()
         child = Child(name, proc, log)
         if pattern is None:

@@ -43,6 +43,13 @@ S2 = "I had the feeling/sensation that the temporal synchrony between haptic and
 TEXT_MAX_CHARS = 500  # the comment box of the end page
 
 
+MAX_ABORTS_IN_A_ROW = 3  # a round aborted this often in a row stops the study (resumable)
+
+
+class StudyStopped(Exception):
+    """The study cannot go on now (its reason); ``--resume`` continues it later."""
+
+
 class RoundAborted(Exception):
     """A round cut off midway (its reason is recorded in the aborted row's ``note``)."""
 
@@ -522,8 +529,14 @@ async def _one_round(sd: StudyDir, beh: TsvAppender, participant, e: dict, n_in_
             row.update(status="aborted", note=str(why)[:200], wall_duration_s=round(time.monotonic() - t0, 3))
             beh.append(row)
             counts["aborted"] += 1
+            failed = counts.setdefault("failed_in_a_row", 0) + 1
+            counts["failed_in_a_row"] = failed
+            if failed >= MAX_ABORTS_IN_A_ROW:
+                raise StudyStopped(f"round {e['index'] + 1} aborted {failed} times in a row ({why}); the study "
+                                   "stopped: fix the cause, then continue with --resume") from None
             log(f"study: round {e['index'] + 1} aborted ({why}); running it again")
             continue
+        counts["failed_in_a_row"] = 0
         row.update(status="completed", note="", wall_duration_s=round(time.monotonic() - t0, 3))
         beh.append(row)
         counts["ran"] += 1

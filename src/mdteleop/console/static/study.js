@@ -22,6 +22,7 @@ function build() {
 
 function showRound(m) {
   study.round = m; study.t0 = null; study.forceErrors = 0; study.overForce = false; study.speeds = [];
+  window.mdt.state = null;  // the last round's station said nothing about this one
   $("studywait").hidden = true;
   const box = $("studybox");
   box.innerHTML = "";

@@ -197,7 +197,8 @@ def instructions_view(experiment: str, resumed: bool) -> dict:
     if experiment == "a":
         blocks = [
             _text("You move a ball (the tool) with the device and touch a flat surface several times. The picture is "
-                  "the remote camera: it reaches you with the network's delay."),
+                  "the remote camera: it reaches you with the network's delay. With the mouse: drag in the picture, "
+                  "or hold the arrow keys \u2193 and \u2191 (they move at the speed to follow)."),
             _text("An orange ball moves at the speed to follow; your measured speed is shown as a number. Move at "
                   "that speed, touch the surface, press briefly, and move back up."),
             _text("First you feel a round without delay: the reference. After each further round, rate how natural "
@@ -205,8 +206,9 @@ def instructions_view(experiment: str, resumed: bool) -> dict:
         ]
     else:
         blocks = [
-            _text("The object has three areas side by side. Touch each area once, one after the other, and decide "
-                  "whether it is soft, medium or hard."),
+            _text("The object has three areas side by side. Touch each area once, from left to right, and decide "
+                  "whether it is soft, medium or hard. With the mouse: drag in the picture, or hold the arrow keys "
+                  "(\u2193 \u2191 down and up, \u2190 \u2192 to the next area)."),
             _text(f"Keep the force below {FORCE_LIMIT_N:g} N (the bar turns red above it) and finish within "
                   f"{TIME_LIMIT_S:g} s. Too much force, too much time and a wrong stiffness are errors; the page "
                   "shows them as they happen."),

@@ -30,6 +30,8 @@ function showRound(m) {
   box.appendChild(el("h3", {}, title));
   if (m.experiment === "a") {
     const v = m.target_velocity_m_per_s;
+    const sp = $("speed");  // the arrow keys move at the target velocity (pointer device)
+    for (const o of sp.options) if (Math.abs(parseFloat(o.value) - v) < 1e-6) sp.value = o.value;
     box.appendChild(el("div", {}, `Follow the orange ball: ${(v * 100).toFixed(0)} cm/s`));
     const track = el("div", { id: "studytrack" });
     track.appendChild(el("div", { id: "studyball" }));

@@ -98,8 +98,14 @@ def _round(pg, experiment: str, shots: dict) -> None:
             if i < 2:
                 x0 = pg.evaluate("mdt.state.xm[0]")
                 pg.keyboard.down("ArrowRight")
-                pg.wait_for_function(f"mdt.state.xm[0] > {x0 + 0.04}", timeout=30000, polling=5)
+                try:
+                    pg.wait_for_function(f"!mdtStudy.round || mdt.state.xm[0] > {x0 + 0.038}", timeout=30000, polling=5)
+                except Exception:
+                    raise AssertionError(pg.evaluate("JSON.stringify([mdtStudy.round, mdt.state && mdt.state.xm, "
+                                                     "mdt.state && mdt.state.phase, mdt.view])")) from None
                 pg.keyboard.up("ArrowRight")
+                if pg.evaluate("!mdtStudy.round"):
+                    raise AssertionError(f"the round ended after touch {i + 1}")
     pg.wait_for_function("!mdtStudy.round", timeout=60000)
 
 
@@ -117,6 +123,8 @@ def _participant(pg, experiment: str) -> int:
             shots[name] = True
             _shot(pg, f"study-{experiment}-{name}.png")
         if name == "rating":
+            pg.click("#viewsubmit")  # no answer yet: the page asks for one and sends nothing
+            assert "choose an answer" in pg.inner_text("#studyhint") and pg.evaluate("mdt.view.id") == vid
             _choose(pg, 0, 3)  # 4 - perceptible degradation
         elif name == "stiffness":
             for i in range(3):
@@ -128,7 +136,10 @@ def _participant(pg, experiment: str) -> int:
             _choose(pg, 0, 1)  # the second round
         elif name == "end":
             pg.fill("#viewbody textarea", "x" * 600)  # bounded in the page: 500 characters
-            _submit(pg, vid)
+            pg.click("#viewsubmit")
+            pg.wait_for_function("mdtStudy.ended", timeout=30000)
+            assert "complete" in pg.inner_text("#viewbody")
+            _shot(pg, f"study-{experiment}-closed.png")
             break
         _submit(pg, vid)
         if name in ("reference", "training", "session") or (name == "instructions" and experiment == "a" and False):

@@ -330,12 +330,16 @@ def run_live(sd: StudyDir, plan: dict, check: LiveCheck, *, open_browser: bool, 
         task = asyncio.current_task()
         for sig in (signal.SIGTERM, signal.SIGINT):
             loop.add_signal_handler(sig, task.cancel)
+        counts = {"ran": 0, "aborted": 0, "complete": False}
         try:
             p = LiveParticipant(srv, check, workdir, rate=rate, log=log)
-            return await run_study(sd, plan, p, log=log)
+            counts = await run_study(sd, plan, p, log=log)
+            return counts
         except asyncio.CancelledError:
-            return {"ran": 0, "aborted": 0, "complete": False}
+            return counts
         finally:
+            srv.broadcast({"type": "study", "phase": "ended", "complete": bool(counts.get("complete"))})
+            await asyncio.sleep(0.3)  # the page gets it before the server goes
             await srv.stop()
             shutil.rmtree(workdir, ignore_errors=True)
 

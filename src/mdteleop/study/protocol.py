@@ -234,8 +234,9 @@ def training_view(i: int, n: int) -> dict:
 
 def session_view(s: int, n: int, first: bool) -> dict:
     blocks = [] if first else [_text("Take a short break. Continue when you are ready.")]
-    blocks.append(_text(f"Session {s + 1} of {n}."))
-    return {"id": f"session-{s}", "title": "Break" if not first else f"Session {s + 1}", "blocks": blocks,
+    blocks.append(_text(f"Session {s + 1} of {n} begins. Each round starts by itself when the picture is ready; "
+                        "the questions follow each round."))
+    return {"id": f"session-{s}", "title": "Break" if not first else f"Session {s + 1} of {n}", "blocks": blocks,
             "submit": "Continue"}
 
 

@@ -90,12 +90,45 @@ function tick() {
   requestAnimationFrame(tick);
 }
 
+function ended(complete) {
+  study.ended = true;
+  window.mdt.opEnded = true;  // no reconnecting: the study's console is gone
+  $("studybox").hidden = true; $("studywait").hidden = true;
+  $("viewtitle").textContent = complete ? "Thank you" : "The study has stopped";
+  const body = $("viewbody");
+  body.innerHTML = "";
+  body.appendChild(el("p", {}, complete ? "The study is complete. You can close this page."
+                                        : "Please tell the experimenter. Your answers so far are saved."));
+  $("viewsubmit").hidden = true;
+  $("view").hidden = false;
+}
+
 window.mdtExtension = (m) => {
   if (m.type === "hello" && m.study) { document.body.classList.add("study"); between(); }
+  if (m.type === "view" && m.view && /^(rating|likert)-/.test(m.view.id)) {  // long labels: one per line
+    document.querySelectorAll("#viewbody .choice").forEach((row) => row.classList.add("column"));
+  }
   if (m.type !== "study") return;
   if (m.phase === "round") showRound(m);
   else if (m.phase === "between") between();
   else if (m.phase === "view") { $("studywait").hidden = true; $("studybox").hidden = true; }
+  else if (m.phase === "ended") ended(m.complete);
 };
 
-window.addEventListener("DOMContentLoaded", () => { build(); requestAnimationFrame(tick); });
+function requireAnswers(ev) {  // capture phase: before console.js sends the response
+  if (!document.body.classList.contains("study") || ev.target.id !== "viewsubmit") return;
+  const rows = [...document.querySelectorAll("#viewbody .choice")];
+  const missing = rows.filter((r) => !r.querySelector("button.on"));
+  let hint = $("studyhint");
+  if (!missing.length) { if (hint) hint.remove(); return; }
+  ev.stopImmediatePropagation(); ev.preventDefault();
+  if (!hint) { hint = el("p", { id: "studyhint", class: "err" }); $("viewbody").appendChild(hint); }
+  hint.textContent = missing.length === 1 && rows.length === 1 ? "Please choose an answer." :
+    "Please choose an answer for every question.";
+}
+
+window.addEventListener("DOMContentLoaded", () => {
+  build();
+  document.addEventListener("click", requireAnswers, true);
+  requestAnimationFrame(tick);
+});

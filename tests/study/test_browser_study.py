@@ -20,7 +20,6 @@ from mdteleop.study.data import read_tsv
 CLI = [sys.executable, "-m", "mdteleop.cli.main"]
 ARTIFACTS = Path(os.environ.get("MDTELEOP_ARTIFACTS", "test-artifacts"))
 VIEWPORT = {"width": 1280, "height": 800}
-pytestmark = pytest.mark.slow
 
 
 @pytest.fixture(scope="module")

@@ -25,8 +25,10 @@ def run(coro):
     return asyncio.run(asyncio.wait_for(coro, 30))
 
 
-async def _server(**kw):
+async def _server(before_start=None, **kw):
     srv = ConsoleServer("sekrit-token", bind_console("127.0.0.1", 0), **kw)
+    if before_start is not None:
+        before_start(srv)  # routes are added before the server starts (aiohttp freezes its router)
     await srv.start()
     op, con = F.socket_pair()
     srv.attach_feed(con)
@@ -193,11 +195,17 @@ def test_extension_routes_messages_and_numbered_events():
     from aiohttp import web
 
     async def go():
-        srv, op, base = await _server()
         got = []
 
         async def study(request):
             return web.json_response({"study": True})
+
+        def routes(srv):
+            with pytest.raises(ValueError):
+                srv.add_route("GET", "/ws", study)
+            srv.add_route("GET", "/study", study)
+
+        srv, op, base = await _server(before_start=routes)
 
         def on_rating(c, msg):
             v = msg.get("value")
@@ -207,10 +215,7 @@ def test_extension_routes_messages_and_numbered_events():
 
         with pytest.raises(ValueError):
             srv.on_message("pointer", on_rating)  # the console's own types stay its own
-        with pytest.raises(ValueError):
-            srv.add_route("GET", "/ws", study)
         srv.on_message("rating", on_rating)
-        srv.add_route("GET", "/study", study)
         try:
             async with aiohttp.ClientSession(cookie_jar=aiohttp.CookieJar(unsafe=True)) as s:
                 async with s.get(f"{base}/study") as r:

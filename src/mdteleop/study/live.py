@@ -195,6 +195,11 @@ class LiveParticipant:
             self._answers.set_result(answers)
 
     async def show(self, view: dict, context: dict) -> dict:
+        if self.device == "sim":  # the dry run over a network: the simulated operator answers, as in --local
+            from .protocol import SimParticipant
+
+            self.server.broadcast({"type": "study", "phase": "view", "view_id": view["id"]})
+            return await SimParticipant().show(view, context)
         self._view = view
         self._answers = asyncio.get_running_loop().create_future()
         self._shown_to = None

@@ -95,10 +95,10 @@ def _round(pg, experiment: str, shots: dict) -> None:
                 shots["round"] = True
                 _shot(pg, f"study-{experiment}-round.png")
             if i < 2:
-                x0 = pg.evaluate("mdt.state.xm[0]")
+                target = -0.04 + 0.04 * (i + 1) - 0.008  # [m] the next area's centre (areas 4 cm wide), nearly
                 pg.keyboard.down("ArrowRight")
                 try:
-                    pg.wait_for_function(f"!mdtStudy.round || mdt.state.xm[0] > {x0 + 0.038}", timeout=30000, polling=5)
+                    pg.wait_for_function(f"!mdtStudy.round || mdt.state.xm[0] > {target}", timeout=30000, polling=5)
                 except Exception:
                     raise AssertionError(pg.evaluate("JSON.stringify([mdtStudy.round, mdt.state && mdt.state.xm, "
                                                      "mdt.state && mdt.state.phase, mdt.view])")) from None

@@ -337,7 +337,7 @@ function makePlot() {
     axes: [
       { stroke: "#8b95a5", grid: { stroke: "#262b33" }, ticks: { stroke: "#262b33" },
         incrs: [1, 2, 5], values: (u, vals) => vals.map((v) => (lastForceT > -Infinity ? `${Math.round(v - lastForceT) || 0} s` : "")) },
-      { stroke: "#8b95a5", grid: { stroke: "#262b33" }, ticks: { stroke: "#262b33" }, size: 40, values: (u, vals) => vals.map((v) => v + " N") },
+      { stroke: "#8b95a5", grid: { stroke: "#262b33" }, ticks: { stroke: "#262b33" }, size: 50, values: (u, vals) => vals.map((v) => v + " N") },
     ],
     series: [{}, { stroke: "#3fb950", width: 2, points: { show: false } },
       { stroke: () => (peakNow() > mdt.forceLimit ? "#f85149" : "#c9d1d9"), width: 1.5, dash: [6, 5], points: { show: false } }],

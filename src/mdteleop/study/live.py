@@ -32,6 +32,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from mdteleop.console.local import Child
 from mdteleop.experiments.trial import COUNT_METRICS, FLAG_METRICS, flatten_metrics
 from mdteleop.sim.metrics import FORCE_LIMIT_N
 
@@ -135,35 +136,6 @@ def _die_with_parent() -> None:
         ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
     except (OSError, AttributeError):
         pass
-
-
-class Child:
-    def __init__(self, name: str, proc: asyncio.subprocess.Process, log: Path) -> None:
-        self.name, self.proc, self.log = name, proc, log
-
-    def text(self) -> str:
-        try:
-            return self.log.read_text(errors="replace")
-        except OSError:
-            return ""
-
-    def last_error(self) -> str:
-        lines = [ln for ln in self.text().splitlines() if "error" in ln.lower()]
-        return lines[-1] if lines else (self.text().strip().splitlines() or ["(no output)"])[-1]
-
-    async def stop(self, timeout_s: float = 10.0) -> int | None:
-        p = self.proc
-        if p.returncode is None:
-            try:
-                p.send_signal(signal.SIGTERM)
-            except ProcessLookupError:
-                pass
-            try:
-                await asyncio.wait_for(p.wait(), timeout_s)
-            except asyncio.TimeoutError:
-                p.kill()
-                await p.wait()
-        return p.returncode
 
 
 class LiveParticipant:

@@ -102,6 +102,13 @@ class Settings:
                 "--k-init", f"{self.prior_n_per_cm:g}N/cm"]
 
 
+def _read_log(log: Path) -> str:
+    try:
+        return log.read_text(errors="replace")
+    except OSError:
+        return ""
+
+
 class ChildFailed(RuntimeError):
     pass
 
@@ -113,10 +120,7 @@ class Child:
         self.name, self.proc, self.log = name, proc, log
 
     def text(self) -> str:
-        try:
-            return self.log.read_text(errors="replace")
-        except OSError:
-            return ""
+        return _read_log(self.log)
 
     def last_error(self) -> str:
         lines = [ln for ln in self.text().splitlines() if "error" in ln.lower()]
@@ -135,6 +139,34 @@ class Child:
                 p.kill()
                 await p.wait()
         return p.returncode
+
+
+async def spawn_child(workdir: Path, name: str, args: list[str], pattern: str | None, *, pass_fds=(),
+                      failure: type[Exception] = ChildFailed, preexec_fn=None) -> tuple[Child, re.Match | None]:
+    """Start ``mdteleop ARGS`` with its output appended to ``workdir/NAME.log``; with ``pattern``,
+    wait (at most START_TIMEOUT_S) for the child to print it and return its match. A child that
+    exits or stays silent first raises ``failure`` (one line with the child's last error)."""
+    log = workdir / f"{name}.log"
+    start = len(_read_log(log))  # measured before the start: the child may print its line at once
+    fh = open(log, "ab")
+    proc = await asyncio.create_subprocess_exec(*CLI, *args, stdin=asyncio.subprocess.DEVNULL, stdout=fh, stderr=fh,
+                                                pass_fds=tuple(pass_fds), env=dict(os.environ, PYTHONUNBUFFERED="1"),
+                                                preexec_fn=preexec_fn)
+    fh.close()
+    child = Child(name, proc, log)
+    if pattern is None:
+        return child, None
+    rx = re.compile(pattern)
+    end = time.monotonic() + START_TIMEOUT_S
+    while time.monotonic() < end:
+        m = rx.search(child.text()[start:])
+        if m:
+            return child, m
+        if proc.returncode is not None:
+            raise failure(f"{name} exited ({proc.returncode}): {child.last_error()}")
+        await asyncio.sleep(0.05)
+    await child.stop()
+    raise failure(f"{name} did not start within {START_TIMEOUT_S:g} s")
 
 
 class LocalConsole:
@@ -204,27 +236,7 @@ class LocalConsole:
     # ---- children
 
     async def _spawn(self, name: str, args: list[str], pattern: str | None, pass_fds=()) -> tuple[Child, re.Match | None]:
-        log = self.workdir / f"{name}.log"
-        fh = open(log, "ab")
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
-        proc = await asyncio.create_subprocess_exec(*CLI, *args, stdin=asyncio.subprocess.DEVNULL, stdout=fh, stderr=fh,
-                                                    pass_fds=tuple(pass_fds), env=env)
-        fh.close()
-        child = Child(name, proc, log)
-        start = len(child.text())
-        if pattern is None:
-            return child, None
-        rx = re.compile(pattern)
-        end = time.monotonic() + START_TIMEOUT_S
-        while time.monotonic() < end:
-            m = rx.search(child.text()[start:])
-            if m:
-                return child, m
-            if proc.returncode is not None:
-                raise ChildFailed(f"{name} exited ({proc.returncode}): {child.last_error()}")
-            await asyncio.sleep(0.05)
-        await child.stop()
-        raise ChildFailed(f"{name} did not start within {START_TIMEOUT_S:g} s")
+        return await spawn_child(self.workdir, name, args, pattern, pass_fds=pass_fds)
 
     async def _ensure(self) -> None:
         s = self.settings

@@ -20,11 +20,9 @@ from __future__ import annotations
 import asyncio
 import json
 import math
-import os
 import re
 import shutil
 import signal
-import sys
 import tempfile
 import time
 import webbrowser
@@ -32,7 +30,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from mdteleop.console.local import Child
+from mdteleop.console.local import Child, spawn_child
 from mdteleop.experiments.trial import COUNT_METRICS, FLAG_METRICS, flatten_metrics
 from mdteleop.sim.metrics import FORCE_LIMIT_N
 
@@ -41,8 +39,6 @@ from .protocol import TIME_LIMIT_S, RoundAborted, run_study
 
 __all__ = ["LiveCheck", "LiveError", "LiveParticipant", "check_live", "preflight", "run_live"]
 
-CLI = [sys.executable, "-m", "mdteleop.cli.main"]
-START_TIMEOUT_S = 90.0  # [s] a child must print its address within this (a first run compiles)
 ROUND_MAX_S = {"a": 40.0, "b": 60.0}  # [s] a round's cap (B: four times the task's 15 s limit)
 TAB_GONE_S = 2.0  # [s] a round without a controlling tab this long is aborted
 VENDOR = ("forcedimension", "openhaptics")
@@ -194,27 +190,8 @@ class LiveParticipant:
     # ---- rounds
 
     async def _spawn(self, name: str, args: list[str], pattern: str | None, pass_fds=()) -> tuple[Child, Any]:
-        log = self.workdir / f"{name}.log"
-        fh = open(log, "ab")
-        start = log.stat().st_size
-        proc = await asyncio.create_subprocess_exec(*CLI, *args, stdin=asyncio.subprocess.DEVNULL, stdout=fh, stderr=fh,
-                                                    pass_fds=tuple(pass_fds), env=dict(os.environ, PYTHONUNBUFFERED="1"),
-                                                    preexec_fn=_die_with_parent)
-        fh.close()
-        child = Child(name, proc, log)
-        if pattern is None:
-            return child, None
-        rx = re.compile(pattern)
-        end = time.monotonic() + START_TIMEOUT_S
-        while time.monotonic() < end:
-            m = rx.search(child.text()[start:])
-            if m:
-                return child, m
-            if proc.returncode is not None:
-                raise RoundAborted(f"{name} exited ({proc.returncode}): {child.last_error()}")
-            await asyncio.sleep(0.05)
-        await child.stop()
-        raise RoundAborted(f"{name} did not start within {START_TIMEOUT_S:g} s")
+        return await spawn_child(self.workdir, name, args, pattern, pass_fds=pass_fds, failure=RoundAborted,
+                                 preexec_fn=_die_with_parent)
 
     async def run_round(self, entry: dict, sd: StudyDir, attempt: int) -> dict:
         from mdteleop.console import feed as F

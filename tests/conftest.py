@@ -51,3 +51,21 @@ def compiled_stations():
     from mdteleop.rt.common import warm_up_stations
 
     warm_up_stations(Scenario(), op=True, top=True)
+
+
+@pytest.fixture(scope="module")
+def browser():
+    """A headless Chromium through Playwright, per module (Debian's ``chromium``; ``.ci/run``
+    installs it). Missing: skipped, except under ``CI=true`` where the run fails."""
+    from mdteleop.console.browser import find_chromium, launch
+
+    exe = find_chromium()
+    if exe is None:
+        if os.environ.get("CI", "").lower() in ("1", "true", "yes"):
+            pytest.fail("no Chromium for the browser tests (apt-get install chromium)")
+        pytest.skip("no Chromium (apt-get install chromium)")
+    sync_api = pytest.importorskip("playwright.sync_api")
+    with sync_api.sync_playwright() as p:
+        b = launch(p, exe)
+        yield b
+        b.close()

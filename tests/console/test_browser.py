@@ -20,25 +20,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mdteleop.console.browser import find_chromium, launch
-
 CLI = [sys.executable, "-m", "mdteleop.cli.main"]
 ARTIFACTS = Path(os.environ.get("MDTELEOP_ARTIFACTS", "test-artifacts"))
 VIEWPORT = {"width": 1280, "height": 800}
-
-
-@pytest.fixture(scope="module")
-def browser():
-    exe = find_chromium()
-    if exe is None:
-        if os.environ.get("CI", "").lower() in ("1", "true", "yes"):
-            pytest.fail("no Chromium for the browser tests (apt-get install chromium)")
-        pytest.skip("no Chromium (apt-get install chromium)")
-    sync_api = pytest.importorskip("playwright.sync_api")
-    with sync_api.sync_playwright() as p:
-        b = launch(p, exe)
-        yield b
-        b.close()
 
 
 def _wait_line(path: Path, pattern: str, proc: subprocess.Popen, timeout_s: float = 120.0) -> re.Match:

@@ -17,11 +17,10 @@ from .test_browser import (
     _shot,
     _stop,
     _wait_line,
-    browser,  # noqa: F401 - the module-scoped fixture
 )
 
 
-def test_pattern_camera_frames_lag_capture_by_the_backward_delay_and_no_more(browser, tmp_path, compiled_stations):  # noqa: F811
+def test_pattern_camera_frames_lag_capture_by_the_backward_delay_and_no_more(browser, tmp_path, compiled_stations):
     # The three stations run at normal priority here: on a two-core machine three SCHED_FIFO loops
     # busy-waiting before each deadline take the cores from the browser, and this test measures
     # the display path (the loops' own timing is measured by test_browser.py and bench_console.py).

@@ -40,12 +40,11 @@ import numpy as np
 from numba import njit
 
 from mdteleop.config import Scenario
-from mdteleop.core import messages as M
 from mdteleop.mujoco import control as CTL
 from mdteleop.mujoco import lwr
 from mdteleop.mujoco.scene import Scene, build_scene
-from mdteleop.sim import runner as R
 from mdteleop.sim import world as W
+from mdteleop.sim.sides import init_remote_state
 
 
 @njit(cache=True, error_model="numpy")
@@ -129,16 +128,8 @@ class MujocoWorld:
         self.scene = scene if scene is not None else build_scene(sc)
         m = self.model = self.scene.model
         self.data = mujoco.MjData(m)
-        pr = R.build_params(sc)
-        self.w_p = pr["world"]
-        self.w_st = W.new_world_state(self.w_p, pr["start"])
-        self.env_k = np.asarray(sc.world.areas, dtype=np.float64)
-        self.geom = W.default_sensor_geometry()
-        self.cam_q = W.camera_queue(self.w_p)
-        self.ranges = np.full(self.geom.shape[0], np.nan)
+        init_remote_state(self, sc, rng)
         self.raw = np.full(self.geom.shape[0], -1.0)
-        self.frame = np.zeros(M.MSG_LEN)
-        self.rng = rng if rng is not None else np.random.default_rng(np.random.SeedSequence(sc.seed).spawn(6)[4])
         self.nv = m.nv
         self.mass = np.zeros((m.nv, m.nv))
         self.jacp = np.zeros((3, m.nv))

@@ -57,20 +57,28 @@ class OperatorSide:
         return bool(self.o_st[0]["done"])
 
 
+def init_remote_state(side, sc: Scenario, rng: np.random.Generator | None) -> None:
+    """The remote side's simulated state, shared by ``RemoteWorld`` and the MuJoCo world:
+    world parameters and state, area stiffnesses [N/m], the distance sensors' geometry and
+    last ranges [m], the camera queue, a frame buffer (M.MSG_LEN) and the sensors' noise
+    generator (default: the scenario seed's fifth stream, as the simulator's runner)."""
+    pr = R.build_params(sc)
+    side.w_p = pr["world"]
+    side.w_st = W.new_world_state(side.w_p, pr["start"])
+    side.env_k = np.asarray(sc.world.areas, dtype=np.float64)
+    side.geom = W.default_sensor_geometry()
+    side.cam_q = W.camera_queue(side.w_p)
+    side.ranges = np.full(side.geom.shape[0], np.nan)
+    side.frame = np.zeros(M.MSG_LEN)
+    side.rng = rng if rng is not None else np.random.default_rng(np.random.SeedSequence(sc.seed).spawn(6)[4])
+
+
 class RemoteWorld:
     """Slave robot, environment, sensors and camera for a scenario (SPEC §3)."""
 
     def __init__(self, sc: Scenario, rng: np.random.Generator | None = None):
-        pr = R.build_params(sc)
         self.sc = sc
-        self.w_p = pr["world"]
-        self.w_st = W.new_world_state(self.w_p, pr["start"])
-        self.env_k = np.asarray(sc.world.areas, dtype=np.float64)
-        self.geom = W.default_sensor_geometry()
-        self.cam_q = W.camera_queue(self.w_p)
-        self.ranges = np.full(self.geom.shape[0], np.nan)
-        self.frame = np.zeros(M.MSG_LEN)
-        self.rng = rng if rng is not None else np.random.default_rng(np.random.SeedSequence(sc.seed).spawn(6)[4])
+        init_remote_state(self, sc, rng)
 
     def sense(self, tick: int):
         """Sensor readings at ``tick``: (x_s, v_s, F_meas, ranges, frame or None)."""

@@ -136,12 +136,7 @@ def run_trial_with_world(sc: Scenario, world, rngs: list[np.random.Generator] | 
             elif k - done_tick >= settle:
                 break
     rec = rec[:k]
-    packets = {}
-    for name, c in zip(M.STREAM_NAMES, chans):
-        s = c.st[0]
-        packets[name] = {"sent": int(s["sent"]), "received": max(0, int(s["delivered"]) - int(s["duplicated"])),
-                         "lost": int(s["lost"]) + int(s["overflow"]),
-                         "duplicated": int(s["duplicated"]), "overflow": int(s["overflow"])}
+    packets = R.packet_counts(chans)
     targets = human.targets
     res = R.TrialResult(scenario=sc, rec=rec if record else rec[:0], touches=human.results, targets=targets,
                         true_k=R.true_stiffness(sc, targets), packets=packets, top_cells=top.cells.copy(),

@@ -342,6 +342,21 @@ def top_cells(sc: Scenario) -> np.ndarray:
 _NO_DRAWS = np.random.default_rng(0)  # the generator of channels that never draw (never drawn from)
 
 
+def packet_counts(chans) -> dict[str, dict[str, int]]:
+    """Per stream (M.STREAM_NAMES order), the packets a trial's channels sent, received, lost,
+    duplicated and had no room for."""
+    packets = {}
+    for name, c in zip(M.STREAM_NAMES, chans):
+        s = c.st[0]
+        # as the networked OP counts them: received = distinct packets (a duplicate copy is
+        # refused there), lost = every packet that did not arrive for a reason other than
+        # being still in flight (random loss and, never in practice, no room)
+        packets[name] = {"sent": int(s["sent"]), "received": max(0, int(s["delivered"]) - int(s["duplicated"])),
+                         "lost": int(s["lost"]) + int(s["overflow"]),
+                         "duplicated": int(s["duplicated"]), "overflow": int(s["overflow"])}
+    return packets
+
+
 def run_trial(sc: Scenario, record: bool = True) -> TrialResult:
     """Run one trial; returns the metrics (SPEC §6) and, with ``record``, the time series."""
     pr = build_params(sc)
@@ -398,15 +413,7 @@ def run_trial(sc: Scenario, record: bool = True) -> TrialResult:
                   o_st, pr["operator"], targets, categories, results, perc_buf,
                   *cargs, *rngs, summ, rec)
     rec = rec[:n_run]
-    packets = {}
-    for name, c in zip(M.STREAM_NAMES, chans):
-        s = c.st[0]
-        # as the networked OP counts them: received = distinct packets (a duplicate copy is
-        # refused there), lost = every packet that did not arrive for a reason other than
-        # being still in flight (random loss and, never in practice, no room)
-        packets[name] = {"sent": int(s["sent"]), "received": max(0, int(s["delivered"]) - int(s["duplicated"])),
-                         "lost": int(s["lost"]) + int(s["overflow"]),
-                         "duplicated": int(s["duplicated"]), "overflow": int(s["overflow"])}
+    packets = packet_counts(chans)
     true_k = true_stiffness(sc, targets)  # ground truth for identification errors
     o = o_st[0]
     res = TrialResult(scenario=sc, rec=rec, touches=results, targets=targets,

@@ -32,14 +32,12 @@ from mdteleop.experiments.paper import (
 )
 from mdteleop.experiments.stats import experiment_b_statistics, group_summary, task_performance
 from mdteleop.report.figures import _delay_label, _save, format_p
-from mdteleop.report.markdown import _mean_sd, _num, markdown_table
+from mdteleop.report.markdown import REPORT_FILE, _mean_sd, _num, markdown_table
 
 from .data import STUDY_FILE, read_tsv
 from .protocol import answer_errors
 
 __all__ = ["ReportError", "load_study", "simulate_rounds", "write_study_report", "rating_compromise"]
-
-REPORT_FILE = "report.md"
 
 
 class ReportError(ValueError):

@@ -1,5 +1,5 @@
 """``op``/``top`` select the three methods like ``simulate``; the virtual scene (a stiffness
-reported at contact) exists in the simulator only."""
+reported at contact) is proposed by an OP, never pinned by a TOP."""
 
 from __future__ import annotations
 
@@ -18,14 +18,14 @@ def key(tmp_path):
     return p
 
 
-@pytest.mark.parametrize("station", ["top", "op"])
-def test_virtual_scene_is_refused_by_the_networked_stations(tmp_path, key, station):
+def test_the_top_does_not_pin_the_virtual_scene_and_an_op_may_propose_it(tmp_path, key):
     cfg = tmp_path / "a.toml"
     cfg.write_text('[world]\nscene = "virtual"\n')
-    addr = ["--listen", "127.0.0.1:0"] if station == "top" else ["--connect", "127.0.0.1:9"]
-    r = runner.invoke(app, [station, "--key", str(key), *addr, "--config", str(cfg)])
+    r = runner.invoke(app, ["top", "--key", str(key), "--listen", "127.0.0.1:0", "--config", str(cfg)])
     assert r.exit_code == 2 and r.stderr.count("\n") == 1, r.stderr
-    assert r.stderr.startswith("error: world.scene 'virtual'") and "'simulate' only" in r.stderr
+    assert r.stderr.startswith("error: world.scene 'virtual'") and "an OP session proposes it" in r.stderr
+    r = runner.invoke(app, ["op", "--key", str(key), "--connect", "127.0.0.1:9", "--config", str(cfg), "--rate", "7"])
+    assert r.exit_code == 2 and "world.scene" not in r.stderr and "7" in r.stderr, r.stderr  # the scene passed
 
 
 @pytest.mark.parametrize("station", ["top", "op"])

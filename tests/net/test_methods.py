@@ -36,9 +36,39 @@ def test_a_top_pinned_to_a_method_refuses_the_other_mdt():
     assert code == P.REASON_MISMATCH and why == "method mismatch: op mdt-dt, top mdt"
 
 
-def test_the_virtual_scene_is_refused_by_a_top():
-    """The TOP measures the stiffness with its force sensor; the virtual scene is the simulator's."""
+def test_the_virtual_scene_is_accepted_only_by_a_top_with_a_simulated_world():
+    """A real robot measures the stiffness with its force sensor; a simulated world (the
+    paper's Experiment A environment) may report it at contact."""
     sc = scenario_from_flags(None, method="mdt").model_copy(deep=True)
     sc.world.scene = "virtual"
-    code, why = SessionPolicy(1000.0).judge(P.Handshake(1000.0, bytes(16), session=session_blob(sc)))
-    assert code == P.REASON_CONFIG and "virtual" in why and "simulator" in why
+    hello = P.Handshake(1000.0, bytes(16), session=session_blob(sc))
+    code, why = SessionPolicy(1000.0).judge(hello)
+    assert code == P.REASON_CONFIG and "world.scene virtual" in why and "--robot sim" in why
+    assert SessionPolicy(1000.0, virtual_scene=True).judge(hello) is None
+
+
+def test_a_top_with_the_simulated_robot_reports_the_virtual_scene_at_contact():
+    """The session's station holds the stiffness map as the simulator's virtual scene does."""
+    import numpy as np
+
+    from mdteleop.net.protocol import keygen, load_key
+    from mdteleop.rt.top import TopRuntime
+    from mdteleop.sim.runner import top_cells
+    from mdteleop.stations.top import CELL_K_REPORTED
+
+    sc = scenario_from_flags(None, method="mdt", stiffness="100N/m,500N/m,2500N/m").model_copy(deep=True)
+    sc.world.scene = "virtual"
+    import tempfile
+    from pathlib import Path
+
+    with tempfile.TemporaryDirectory() as d:
+        psk = load_key(keygen(Path(d) / "k.key"))
+    rt = TopRuntime(sc, psk, "127.0.0.1:0")
+    try:
+        assert rt.policy.virtual_scene
+        assert np.array_equal(rt.station.cells[:, CELL_K_REPORTED], [100.0, 500.0, 2500.0])
+        assert np.array_equal(rt.station.cells, top_cells(sc))
+        measured = rt._new_station(scenario_from_flags(None, method="mdt"))
+        assert not measured.cells[:, CELL_K_REPORTED].any()  # measured: nothing reported
+    finally:
+        rt.close()

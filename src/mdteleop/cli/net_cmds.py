@@ -82,16 +82,18 @@ def _log_queue(value: str | None) -> int:
     return mib << 20
 
 
-def _scenario(config: Path | None, flags: dict[str, Any], *, given: bool = False):
+def _scenario(config: Path | None, flags: dict[str, Any], *, given: bool = False, virtual_ok: bool = False):
+    """The scenario of a station's flags and ``--config``; ``virtual_ok``: the virtual scene may be
+    proposed (the OP's: a TOP with a simulated world accepts it; the TOP itself never pins it)."""
     from mdteleop.cli.main import UsageError, scenario_and_given
 
     try:
         sc, data = scenario_and_given(config, **flags)
     except UsageError as e:
         raise _Bad(str(e)) from None
-    if sc.world.scene != "measured":
-        raise _Bad(f"world.scene {sc.world.scene!r}: a scene that reports its stiffness (the paper's Experiment A) "
-                   "exists in 'simulate' only; the networked TOP measures the stiffness (scene 'measured')")
+    if sc.world.scene != "measured" and not virtual_ok:
+        raise _Bad(f"world.scene {sc.world.scene!r}: the TOP does not pin a scene that reports its stiffness (the "
+                   "paper's Experiment A); an OP session proposes it, and a TOP with a simulated world accepts it")
     if not any(abs(sc.rate_hz - r) < 1e-9 for r in RUNTIME_RATES_HZ):
         src = f"--rate {flags['rate']}" if flags.get("rate") is not None else "rate_hz"
         raise _Bad(f"{src}: {sc.rate_hz:g} Hz is not a rate of the real-time runtime (use 1000 or 4000 Hz; "
@@ -427,7 +429,7 @@ def op_cmd(
         psk = _key(key)
         sc = _scenario(config, dict(method=method, limit=limit, velocity=velocity, k_init=k_init, stiffness=stiffness, fps=fps,
                                     rate=rate, measuring_time=measuring_time, no_dt=no_dt, margin=margin, task=task,
-                                    duration=duration, seed=seed, tilt=tilt))
+                                    duration=duration, seed=seed, tilt=tilt), virtual_ok=True)
         addr = _address(connect, "--connect", destination=True)
         bind_addr = None if bind is None else _address(bind, "--bind")
         timeout = _positive(connect_timeout, "time", "--connect-timeout", most=CONNECT_TIMEOUT_BOUND_S, unit="s")

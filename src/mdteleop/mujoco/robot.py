@@ -35,6 +35,7 @@ class MujocoRobot(RobotBackend):
     """The scenario's arm, sensors and object in MuJoCo (``mujoco.world``)."""
 
     name = "mujoco"
+    virtual_scene = True  # the session's stiffness map is the MuJoCo object's
 
     def __init__(self, sc: Scenario, rng: np.random.Generator | None = None) -> None:
         from mdteleop.mujoco import require

@@ -137,6 +137,7 @@ class LinkState(enum.Enum):
     ESTABLISHED = "established"  # peer heard within peer_timeout_s
     PEER_LOST = "peer_lost"  # had a peer, silent too long; handshaking again
     REJECTED = "rejected"  # the configuration was refused (see reject_reason)
+    ACCEPTED = "accepted"  # a probe's proposal was accepted (``confirm=False``): no session was established
     CLOSED = "closed"
 
 
@@ -223,6 +224,10 @@ class Link:
     responder's) returns None to accept the proposed session configuration or (REASON_*
     code, one-line reason) to refuse it. Intervals and timeouts [s]; ``path_idle_s`` how long
     the validated path must be silent before another address of the peer is challenged.
+    ``confirm=False`` (an initiator that only probes): a valid HANDSHAKE_ACK (its digest that
+    of the proposal) ends in state ``ACCEPTED`` without a CONFIRM, so the responder never
+    establishes the session (nothing of its state changes; its pending entry ages out), and a
+    REJECT in ``REJECTED`` as usual: "would the peer take this configuration?".
     """
 
     MAX_PENDING = 8  # initiator sessions in handshake remembered at once
@@ -242,6 +247,7 @@ class Link:
         probe_interval_s: float = 0.1,
         video_timeout_s: float = 0.5,
         clock: Callable[[], float] = time.monotonic,
+        confirm: bool = True,
     ) -> None:
         for name, v in (
             ("handshake_interval_s", handshake_interval_s),
@@ -256,6 +262,7 @@ class Link:
         self.initiator = endpoint.peer is not None  # knows where to call: the connecting side (OP)
         self.config = config
         self.accept_session = accept_session
+        self.confirm = confirm
         self.handshake_interval_s = handshake_interval_s
         self.heartbeat_interval_s = heartbeat_interval_s
         self.peer_timeout_s = peer_timeout_s
@@ -264,6 +271,7 @@ class Link:
         self.clock = clock
         self.state = LinkState.CONNECTING
         self.reject_reason: str | None = None
+        self.peer_answer: HandshakeAck | None = None  # a probe's accepted answer (``confirm=False``)
         self.counters = LinkCounters()
         self.reassembler = Reassembler(video_timeout_s)
         self.rtt_s: float | None = None
@@ -564,7 +572,7 @@ class Link:
     def _on_ack(self, r: Received, a: HandshakeAck, now: float) -> None:
         """Initiator: an ACK counts only from the address our HANDSHAKE went to (a connected
         UDP socket's rule) and echoing the nonce of the current attempt."""
-        if not self.initiator or self.state in (LinkState.CLOSED, LinkState.REJECTED):
+        if not self.initiator or self.state in (LinkState.CLOSED, LinkState.REJECTED, LinkState.ACCEPTED):
             self.counters.stale_handshake += 1
             return None
         if r.addr != self._hs_dest:
@@ -587,13 +595,18 @@ class Link:
             self.reject_reason = f"refused the peer's answer: {why[1]}"
             self._event("rejected", self.reject_reason, now)
             return None
+        if not self.confirm:
+            self.state = LinkState.ACCEPTED
+            self.peer_answer = a
+            self._event("accepted", f"{ROLE_NAMES[self.endpoint.opener.peer_role]} accepts the proposal (probe)", now)
+            return None
         self._establish(s, addr, a, now, confirm_echo=a.nonce)
         self.endpoint.send(Confirm(a.nonce), addr)
         return None
 
     def _on_reject(self, r: Received, body: Reject, now: float) -> None:
         if (self.initiator and r.addr == self._hs_dest and constant_time_equal(body.echo, self._nonce)
-                and not self.established and self.state is not LinkState.CLOSED):
+                and not self.established and self.state not in (LinkState.CLOSED, LinkState.ACCEPTED)):
             if not self.endpoint.accept(r):
                 return None
             self.state = LinkState.REJECTED

@@ -54,6 +54,11 @@ class RobotBackend(ABC):
     """A slave robot with its sensors, as the TOP runtime drives it."""
 
     name = "robot"
+    virtual_scene = False
+    """Whether a session may use the virtual scene (``world.scene = 'virtual'``: the station
+    reports the session's stiffness map at contact, Δt = 0, the paper's Experiment A): only
+    for a simulated environment, whose stiffness *is* the session's; a real robot touches a
+    real object, whose stiffness must be measured."""
 
     @property
     @abstractmethod
@@ -106,6 +111,7 @@ class SimulatedRobot(RobotBackend):
     """
 
     name = "sim"
+    virtual_scene = True  # the session's stiffness map is the simulated object's
 
     def __init__(self, sc: Scenario, rng: np.random.Generator | None = None) -> None:
         self.sc = sc

@@ -160,12 +160,15 @@ def _fmt(v: Any) -> str:
 class SessionPolicy:
     """The TOP's judgement of proposed sessions: its rate, its :class:`TopLimits` and the values
     it pins. :meth:`judge` is the link's ``accept_session`` callback; accepted scenarios are
-    kept by digest (the last few) for :meth:`scenario`."""
+    kept by digest (the last few) for :meth:`scenario`. ``virtual_scene``: the TOP's robot
+    simulates its environment (``RobotBackend.virtual_scene``), so a session may use the
+    virtual scene (the paper's Experiment A: the stiffness reported at contact, Δt = 0)."""
 
     rate_hz: float
     limits: TopLimits = field(default_factory=TopLimits)
     pinned: Mapping[str, Any] = field(default_factory=dict)
     max_kept: int = 8
+    virtual_scene: bool = False
 
     def __post_init__(self) -> None:
         self._accepted: dict[bytes, Scenario] = {}
@@ -201,9 +204,10 @@ class SessionPolicy:
         if abs(sc.rate_hz - self.rate_hz) > 1e-9 * self.rate_hz:
             return REASON_RATE, (f"rate_hz mismatch: op {sc.rate_hz:g}, top {self.rate_hz:g} "
                                  "(the TOP's loop runs at its own --rate)")
-        if sc.world.scene != "measured":
-            return REASON_CONFIG, (f"world.scene {sc.world.scene} is the simulator's (simulate, experiment a): "
-                                   "a TOP measures the stiffness with its force sensor")
+        if sc.world.scene != "measured" and not self.virtual_scene:
+            return REASON_CONFIG, (f"world.scene {sc.world.scene}: this TOP's robot touches a real object and measures "
+                                   "its stiffness with its force sensor (a virtual scene needs a simulated world: "
+                                   "--robot sim or mujoco)")
         if sc.op.method not in lim.methods:
             return REASON_METHOD, f"method {sc.op.method} is not allowed by the TOP (allowed: {', '.join(lim.methods)})"
         mine = sc.model_dump(mode="json")
@@ -232,3 +236,44 @@ class SessionPolicy:
                     return REASON_LIMIT, (f"{name} ({', '.join(f'{c:.3g}' for c in x)}) m{extent} leaves the TOP's "
                                           f"workspace of +/- {w:g} m (--workspace)")
         return None
+
+
+PROBE_TIMEOUT_S = 5.0  # [s] default wait for a TOP's answer to one probe (HANDSHAKE is repeated every 0.25 s)
+
+
+class ProbeError(RuntimeError):
+    """The TOP could not be asked (no answer in time, a link-level mismatch of ours)."""
+
+
+def probe_session(address: str, psk: bytes, sc: Scenario, *, timeout_s: float = PROBE_TIMEOUT_S) -> str | None:
+    """Ask the TOP at ``address`` ("HOST:PORT") whether it would accept the session ``sc``
+    (its proposal, :func:`session_blob`), without starting it: the handshake stops at the
+    TOP's answer (``Link(confirm=False)``), so the TOP establishes nothing and its world,
+    station and current session stay as they are. Returns None (accepted: the answer echoes
+    the proposal's digest) or the TOP's one-line reason for refusing it; ``ProbeError``
+    when no answer comes within ``timeout_s`` [s] (wrong address or key, TOP not running:
+    a datagram of another key is dropped unanswered). Blocks: for tools, never a control loop."""
+    import time
+
+    from mdteleop.net.link import Link, LinkState
+    from mdteleop.net.udp import UdpEndpoint, parse_hostport
+
+    if not (math.isfinite(timeout_s) and timeout_s > 0):
+        raise ValueError(f"timeout_s={timeout_s} must be > 0")
+    host, port = parse_hostport(address, what="TOP address")
+    ep = UdpEndpoint(("::", 0) if ":" in host else ("0.0.0.0", 0), psk, "op", peer=(host, port))  # as OpRuntime binds
+    try:
+        link = Link(ep, op_link_config(sc), confirm=False)
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end:
+            link.service()
+            if link.state is LinkState.ACCEPTED:
+                return None
+            if link.state is LinkState.REJECTED:
+                why = link.reject_reason or "refused"
+                return why.removeprefix("peer refused the connection: ")
+            ep.wait(0.05)
+        raise ProbeError(f"no answer from the TOP at {address} within {timeout_s:g} s (is 'mdteleop top' running "
+                         "there, with the same key file?)")
+    finally:
+        ep.close()

@@ -160,8 +160,9 @@ class TopRuntime:
         self.session_sc = sc  # the scenario of the current (or last) OP session
         self.dt_s = sc.dt_s
         self.limits = limits if limits is not None else TopLimits()
-        self.policy = SessionPolicy(float(sc.rate_hz), self.limits, dict(pinned or {}))
         self.robot = robot if robot is not None else SimulatedRobot(sc)
+        self.policy = SessionPolicy(float(sc.rate_hz), self.limits, dict(pinned or {}),
+                                    virtual_scene=bool(getattr(self.robot, "virtual_scene", False)))
         try:
             self._robot_takes_scenario = len(inspect.signature(self.robot.new_trial).parameters) >= 2
         except (TypeError, ValueError):
@@ -222,7 +223,9 @@ class TopRuntime:
         params[0]["clock_offset_s"] = 0.0
         params[0]["cmd_age_ref_s"] = -1.0
         params[0]["ws_half_m"] = self.limits.workspace_m
-        return TOPS.TopStation(params, self.robot.sensor_geometry)
+        station = TOPS.TopStation(params, self.robot.sensor_geometry)
+        station.cells[:] = R.top_cells(sc)  # the virtual scene's reported stiffnesses (the simulator's, runner.top_cells)
+        return station
 
     def _judge_session(self, h):
         why = self.policy.judge(h)

@@ -31,7 +31,7 @@ def _fail(message: str) -> None:
 
 def _run(experiment: str, participant: str, out: Path, device: str, local: bool, connect: Optional[str], seed: int,
          rounds: Optional[int], sessions: Optional[int], resume: bool, console: Optional[str], open_browser: bool,
-         quiet: bool, rate: Optional[str]) -> None:
+         quiet: bool, rate: Optional[str], key: Optional[Path] = None) -> None:
     from mdteleop.study.data import StudyError, open_study
     from mdteleop.study.plan import build_plan
 
@@ -47,30 +47,30 @@ def _run(experiment: str, participant: str, out: Path, device: str, local: bool,
     if live:
         from mdteleop.study import live as L
         try:
-            check = L.check_live(device, connect, console)
+            check = L.check_live(device, connect, console, key, rate)
         except L.LiveError as e:
             _fail(str(e))
 
     def plan_fn(number: int) -> dict:
         return build_plan(experiment, seed, number, participant, rounds=rounds, sessions=sessions)
 
+    import json
+
     try:
-        open_study(out, experiment, participant, seed=seed, resume=resume, device=device, rounds=rounds,
-                   sessions=sessions)  # every check, nothing written
-        if not resume:
-            plan_fn(0)  # a bad shortening is refused before anything is written
+        sd0 = open_study(out, experiment, participant, seed=seed, resume=resume, device=device, rounds=rounds,
+                         sessions=sessions)  # every check, nothing written
+        # the plan the study will run (a bad shortening is refused here, before anything is written)
+        plan0 = json.loads(sd0.plan_path.read_text()) if resume else plan_fn(sd0.number)
     except (StudyError, ValueError) as e:
         _fail(str(e))
     if live:
         from mdteleop.study import live as L
         try:
-            L.preflight(check)  # the TOP accepts the sessions' configurations (or refuses with a reason)
+            L.preflight(check, plan0)  # a --connect TOP accepts every round's session (or refuses with a reason)
         except L.LiveError as e:
             _fail(str(e))
     sd = open_study(out, experiment, participant, seed=seed, resume=resume, device=device, rounds=rounds,
                     sessions=sessions, plan_fn=plan_fn)
-    import json
-
     plan = json.loads(sd.plan_path.read_text())
     from mdteleop.study.protocol import SimParticipant, StudyStopped, run_study
 
@@ -80,7 +80,7 @@ def _run(experiment: str, participant: str, out: Path, device: str, local: bool,
         if not live:
             counts = asyncio.run(run_study(sd, plan, SimParticipant(), log=say))
         else:
-            counts = L.run_live(sd, plan, check, open_browser=open_browser, log=say, rate=rate)
+            counts = L.run_live(sd, plan, check, open_browser=open_browser, log=say)
     except StudyStopped as e:
         typer.echo(f"study {experiment}: {e}", err=True)
         raise typer.Exit(3) from None
@@ -100,8 +100,11 @@ def _command(experiment: str):
         out: Path = typer.Option(..., help="study directory (one per experiment and plan; participants accumulate)"),
         device: str = typer.Option("pointer", help=DEVICES_HELP),
         local: bool = typer.Option(False, "--local", help="OP + simulated TOP + delay emulation here (the default)"),
-        connect: Optional[str] = typer.Option(None, help="HOST:PORT of a running 'mdteleop top' (real or simulated); the "
-                                              "delay is then the network's plus the emulated one"),
+        connect: Optional[str] = typer.Option(None, help="HOST:PORT of a running 'mdteleop top' (real or simulated; "
+                                              "start it first); the delay is then the network's plus the emulated one. "
+                                              "Before anything is written the TOP is asked whether it accepts every "
+                                              "round's configuration"),
+        key: Optional[Path] = typer.Option(None, help="with --connect: the key file of that TOP (from 'mdteleop keygen')"),
         seed: int = typer.Option(0, help="study seed: with the participant number it fixes every order and draw"),
         rounds: Optional[int] = typer.Option(None, help="keep the first N rounds of each session (pilots, tests)"),
         sessions: Optional[int] = typer.Option(None, help="keep the first N sessions (pilots, tests)"),
@@ -112,7 +115,7 @@ def _command(experiment: str):
         quiet: bool = typer.Option(False, help="only errors"),
     ) -> None:
         _run(experiment, participant, out, device, local, connect, seed, rounds, sessions, resume, console,
-             open_browser, quiet, rate)
+             open_browser, quiet, rate, key)
 
     cmd.__doc__ = {"a": "Experiment A (paper §4.1.1): naturalness ratings vs. shift limit, 3 delays x 24 rounds.",
                    "b": "Experiment B (paper §4.2.1): the liver task, MMT vs. MDT, 4 delays x 2 methods x 2 passes."}[

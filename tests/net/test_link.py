@@ -434,3 +434,28 @@ def test_a_later_copy_from_another_address_is_a_replay_even_in_the_same_batch(en
         copier.close()
     assert len(ib.rows) == 1
     assert top.endpoint.counters.rejected["replay"] == before[0] + 1 and top.counters.off_path == before[1]
+
+
+@pytest.mark.parametrize("accept", [None, _refuse_mmt])
+def test_a_probe_gets_the_answer_and_the_responder_establishes_nothing(endpoints, accept):
+    """``Link(confirm=False)``: the initiator stops at the HANDSHAKE_ACK (state ACCEPTED, no
+    CONFIRM) or the REJECT; the responder's established session, if any, stays its peer."""
+    op, top, pump = connect(endpoints)
+    assert wait_until(lambda: op.established and top.established, 2.0, pump.step)
+    peer = top.peer_session
+    top.accept_session = accept
+    probe = Link(endpoints("op", peer=top.endpoint.address), CFG, confirm=False, **FAST)
+    pump.add(probe)
+    want = LinkState.ACCEPTED if accept is None else LinkState.REJECTED
+    assert wait_until(lambda: probe.state is want, 2.0, pump.step)
+    if accept is None:
+        assert probe.peer_answer is not None and probe.peer_answer.digest == CFG.digest
+        assert pump.kinds(probe) == ["accepted"] and not probe.established
+    else:
+        assert probe.reject_reason == "peer refused the connection: method mismatch: op mdt, top mmt"
+    sent = probe.counters.handshakes_sent
+    pump.run(0.2)
+    assert probe.counters.handshakes_sent == sent  # asked once: no more HANDSHAKEs after the answer
+    assert top.peer_session == peer and top.established  # the established session was not replaced
+    assert "peer_restarted" not in pump.kinds(top)
+    assert probe.send_rows(cmd(0)) == 0

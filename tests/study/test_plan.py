@@ -87,3 +87,21 @@ def test_main_rounds_are_the_simulated_subjects_conditions():
     p = build_plan("b", 5, 1, "S02")
     sim = {c["seed"] for c in experiment_b_conditions(2, base_seed=5) if c["subject"] == 1}
     assert {r["seed"] for r in p["rounds"] if r["phase"] == "main"} == sim
+
+
+@pytest.mark.parametrize("experiment", ["a", "b"])
+def test_a_live_round_proposes_the_simulated_trials_scenario_and_its_config_file_reads_back_equal(experiment):
+    import tomllib
+
+    from mdteleop.config import Scenario
+    from mdteleop.experiments.trial import scenario_for
+    from mdteleop.rt.session import session_config
+    from mdteleop.study.live import ROUND_MAX_S, round_scenario, scenario_toml
+
+    plan = build_plan(experiment, 0, 1, "S02")
+    for entry in plan["rounds"]:
+        live = round_scenario(entry, 4000.0)
+        sim, _ = scenario_for({k: v for k, v in entry.items() if k not in ("phase", "index", "delay_index", "pass")})
+        assert session_config(live) == {**session_config(sim), "max_duration_s": ROUND_MAX_S[experiment], "rate_hz": 4000.0}
+        assert live.world.scene == ("virtual" if experiment == "a" else "measured")  # A: the paper's virtual scene
+        assert Scenario.model_validate(tomllib.loads(scenario_toml(live))) == live  # what the OP's --config holds

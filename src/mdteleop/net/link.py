@@ -39,6 +39,7 @@ import numpy as np
 from mdteleop.core.messages import MSG_LEN
 from mdteleop.net.protocol import (
     CAP_ALL,
+    DATA,
     MAX_INFO_BLOB,
     MAX_SESSION_BLOB,
     NONCE_BYTES,
@@ -132,6 +133,9 @@ def compatibility(local: LinkConfig, peer: Handshake | HandshakeAck, local_name:
     return None
 
 
+_NO_EVENTS: tuple = ()  # what most ticks' Inbox.events is (read-only, shared)
+
+
 class LinkState(enum.Enum):
     CONNECTING = "connecting"  # no peer yet
     ESTABLISHED = "established"  # peer heard within peer_timeout_s
@@ -150,7 +154,7 @@ class LinkEvent:
     t_s: float
 
 
-@dataclass
+@dataclass(slots=True)
 class Inbox:
     """What one :meth:`Link.service` call received from the peer."""
 
@@ -324,11 +328,12 @@ class Link:
         arms: list[Arm] = []
         rtt = None
         if self.state is not LinkState.CLOSED:
+            handle = self._handle
             for r in self.endpoint.poll(commit=False):
-                got = self._handle(r, now)
+                got = handle(r, now)
                 if got is None:
                     continue
-                if isinstance(got, Data):
+                if type(got) is Data:
                     rows.append(got.rows)
                 elif isinstance(got, tuple):
                     frames.append(got)
@@ -336,10 +341,16 @@ class Link:
                     arms.append(got)
                 elif isinstance(got, float):
                     rtt = got
-            self.reassembler.expire(now)
-            self._probe(now)  # after the whole batch: the validated path may be in it too
+            if self.reassembler.pending:
+                self.reassembler.expire(now)
+            if self._peer is not None and self._peer.probes:
+                self._probe(now)  # after the whole batch: the validated path may be in it too
             self._timers(now)
-        events, self._events = self._events, []
+        events = self._events
+        if events:
+            self._events = []
+        else:
+            events = _NO_EVENTS
         out_rows = rows[0] if len(rows) == 1 else np.concatenate(rows) if rows else np.zeros((0, MSG_LEN))
         return Inbox(out_rows, frames, arms, events, rtt)
 
@@ -370,13 +381,21 @@ class Link:
         body = pkt.body
         s = pkt.session_id
         kind = pkt.kind
+        p = self._peer
+        if kind == DATA and p is not None and s == p.session and addr == p.addr:
+            # the control stream (several datagrams a tick): the same checks as the general
+            # path below takes for DATA on the validated path, without the ones for other kinds
+            if not self.endpoint.accept(r):
+                return None
+            self._heard(p, now)
+            p.confirmed = True
+            return body
         if isinstance(body, HandshakeAck):
             return self._on_ack(r, body, now)
         if isinstance(body, Handshake):
             return self._on_hello(r, body, now)
         if isinstance(body, Reject):
             return self._on_reject(r, body, now)
-        p = self._peer
         if isinstance(body, Confirm) and (p is None or s != p.session):
             return self._on_confirm(r, body, now)
         if p is None or s != p.session:

@@ -39,7 +39,7 @@ import time
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import ClassVar
+from typing import ClassVar, NamedTuple
 
 import numpy as np
 from cryptography.exceptions import InvalidTag
@@ -707,13 +707,21 @@ def split_frame(frame_id: int, frame: bytes, chunk_bytes: int = MAX_CHUNK_DATA) 
     ]
 
 
-@dataclass(frozen=True, eq=False)
 class Data:
-    """DATA body: message rows, shape (n, MSG_LEN) float64, 1 <= n <= :data:`MAX_ROWS`."""
+    """DATA body: message rows, shape (n, MSG_LEN) float64, 1 <= n <= :data:`MAX_ROWS`.
 
-    rows: np.ndarray
+    A slotted class rather than a frozen dataclass: one is made for every DATA datagram
+    received (several per control tick), and a frozen dataclass's ``__init__`` costs a
+    microsecond more."""
 
+    __slots__ = ("rows",)
     KIND: ClassVar[int] = DATA
+
+    def __init__(self, rows: np.ndarray) -> None:
+        self.rows = rows
+
+    def __repr__(self) -> str:
+        return f"Data(rows={self.rows!r})"
 
     def encode(self) -> bytes:
         return encode_rows(self.rows)
@@ -733,10 +741,12 @@ def _as_rows(rows: np.ndarray) -> np.ndarray:
 
 
 _F64 = [struct.Struct(f"<{n}d") for n in range(MSG_LEN)]  # n little-endian float64
+_ROW_PACK = [struct.Struct(f"<BB{n}d").pack for n in range(MSG_LEN)]  # row head + n float64 in one call
+_COUNT = [bytes((n,)) for n in range(MAX_ROWS + 1)]  # the DATA payload's row-count byte
 
 
-def _encode_row(row: np.ndarray, i: int) -> bytes:
-    vals = row.tolist()
+def _encode_row(vals: list[float], i: int) -> bytes:
+    """Wire form of one row given as its MSG_LEN Python floats (``row.tolist()``)."""
     if not all(map(math.isfinite, vals)):
         j = next(j for j, v in enumerate(vals) if not math.isfinite(v))
         raise ValueError(f"row {i} field {j} is {vals[j]}: non-finite values are not sent")
@@ -750,7 +760,7 @@ def _encode_row(row: np.ndarray, i: int) -> bytes:
     while last > F_T_SEND and vals[last] == 0.0 and math.copysign(1.0, vals[last]) > 0:
         last -= 1
     n = last  # fields 1..last
-    return ROW_HEAD.pack(int(t), n) + _F64[n].pack(*vals[1 : 1 + n])
+    return _ROW_PACK[n](int(t), n, *vals[1 : 1 + n])
 
 
 def encode_rows(rows: np.ndarray) -> bytes:
@@ -763,7 +773,7 @@ def encode_rows(rows: np.ndarray) -> bytes:
     a = _as_rows(rows)
     if not 1 <= a.shape[0] <= MAX_ROWS:
         raise ValueError(f"{a.shape[0]} rows per datagram not in 1..{MAX_ROWS}")
-    out = struct.pack("<B", a.shape[0]) + b"".join(_encode_row(a[i], i) for i in range(a.shape[0]))
+    out = _COUNT[a.shape[0]] + b"".join(_encode_row(v, i) for i, v in enumerate(a.tolist()))
     if len(out) > MAX_PAYLOAD:
         raise ValueError(f"DATA payload of {len(out)} bytes exceeds {MAX_PAYLOAD}; split the rows")
     return out
@@ -772,42 +782,47 @@ def encode_rows(rows: np.ndarray) -> bytes:
 def split_rows(rows: np.ndarray) -> list[bytes]:
     """DATA payloads for any number of rows, greedily packed in order, each within the size limits."""
     a = _as_rows(rows)
-    encoded = [_encode_row(a[i], i) for i in range(a.shape[0])]
+    encoded = [_encode_row(v, i) for i, v in enumerate(a.tolist())]
+    n = len(encoded)
+    if n <= MAX_ROWS and n * MAX_ROW_BYTES < MAX_PAYLOAD:  # the usual tick: one datagram, no packing needed
+        return [_COUNT[n] + b"".join(encoded)] if n else []
     out: list[bytes] = []
     cur: list[bytes] = []
     size = 1
     for e in encoded:
         if cur and (len(cur) == MAX_ROWS or size + len(e) > MAX_PAYLOAD):
-            out.append(struct.pack("<B", len(cur)) + b"".join(cur))
+            out.append(_COUNT[len(cur)] + b"".join(cur))
             cur, size = [], 1
         cur.append(e)
         size += len(e)
     if cur:
-        out.append(struct.pack("<B", len(cur)) + b"".join(cur))
+        out.append(_COUNT[len(cur)] + b"".join(cur))
     return out
 
 
 def decode_rows(payload: bytes) -> np.ndarray:
     """Message rows of a DATA payload, shape (n, MSG_LEN) float64; :class:`DecodeError` if malformed."""
-    if len(payload) < 1:
+    size = len(payload)
+    if size < 1:
         raise _malformed("DATA: empty payload")
     n_rows = payload[0]
     if not 1 <= n_rows <= MAX_ROWS:
         raise _malformed(f"DATA: row count {n_rows} not in 1..{MAX_ROWS}")
-    rows = np.zeros((n_rows, MSG_LEN))
+    rows = np.zeros((n_rows, MSG_LEN))  # fields the encoder dropped are +0.0
     off = 1
     for i in range(n_rows):
-        if off + ROW_HEAD.size > len(payload):
-            raise _malformed(f"DATA: row {i} header truncated at byte {len(payload)}")
-        t, n = ROW_HEAD.unpack_from(payload, off)
-        off += ROW_HEAD.size
+        if off + 2 > size:
+            raise _malformed(f"DATA: row {i} header truncated at byte {size}")
+        t = payload[off]
+        n = payload[off + 1]
+        off += 2
         if t not in MESSAGE_CLASSES:
             raise _malformed(f"DATA: row {i} has unknown message type {t}")
         if not 2 <= n <= MSG_LEN - 1:
             raise _malformed(f"DATA: row {i} field count {n} not in 2..{MSG_LEN - 1}")
         end = off + 8 * n
-        if end > len(payload):
-            raise _malformed(f"DATA: row {i} fields truncated at byte {len(payload)}")
+        if end > size:
+            raise _malformed(f"DATA: row {i} fields truncated at byte {size}")
         vals = _F64[n].unpack_from(payload, off)
         if not all(map(math.isfinite, vals)):
             j = next(j for j, v in enumerate(vals) if not math.isfinite(v)) + 1
@@ -818,8 +833,8 @@ def decode_rows(payload: bytes) -> np.ndarray:
         rows[i, F_TYPE] = t
         rows[i, 1 : 1 + n] = vals
         off = end
-    if off != len(payload):
-        raise _malformed(f"DATA: {len(payload) - off} trailing bytes")
+    if off != size:
+        raise _malformed(f"DATA: {size - off} trailing bytes")
     return rows
 
 
@@ -862,9 +877,9 @@ def encode_body(body: Body) -> tuple[int, bytes]:
 # sealing and opening
 
 
-@dataclass(frozen=True)
-class Packet:
-    """An accepted datagram: header fields and the parsed body."""
+class Packet(NamedTuple):
+    """An accepted datagram: header fields and the parsed body (a tuple: one is made per
+    datagram received, several per control tick)."""
 
     kind: int
     flags: int

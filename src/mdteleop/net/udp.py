@@ -14,6 +14,7 @@ import selectors
 import socket
 import time
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 
@@ -107,9 +108,9 @@ class EndpointCounters:
         return d
 
 
-@dataclass(frozen=True)
-class Received:
-    """An accepted datagram, where it came from and when it was read (``time.perf_counter_ns``)."""
+class Received(NamedTuple):
+    """An accepted datagram, where it came from and when it was read (``time.perf_counter_ns``);
+    a tuple, cheap to make for each datagram of a control tick."""
 
     packet: Packet
     addr: Address
@@ -146,6 +147,7 @@ class UdpEndpoint:
         self.counters = EndpointCounters()
         self.last_errors: list[str] = []
         self._buf = bytearray(65536)
+        self._view = memoryview(self._buf)  # slicing it copies the datagram once (a bytearray slice copies twice)
         self._closed = False
 
     @property
@@ -211,10 +213,12 @@ class UdpEndpoint:
         ``commit=False``: the datagrams are verified but neither recorded in the replay window
         nor counted as received; the caller passes each one it acts on to :meth:`accept`."""
         out: list[Received] = []
-        buf = self._buf
+        buf, view = self._buf, self._view
+        recv = self.sock.recvfrom_into
+        open_ = self.opener.open
         for _ in range(max_datagrams):
             try:
-                n, addr = self.sock.recvfrom_into(buf)
+                n, addr = recv(buf)
             except (BlockingIOError, InterruptedError):
                 break
             except OSError:
@@ -229,14 +233,14 @@ class UdpEndpoint:
                 self._reject(DecodeError("too_big", f"datagram of {n} bytes exceeds {MAX_DATAGRAM}"), addr)
                 continue
             try:
-                pkt = self.opener.open(bytes(buf[:n]), commit=commit)
+                pkt = open_(bytes(view[:n]), commit=commit)
             except DecodeError as e:
                 self._reject(e, addr)
                 continue
             if commit:
                 self.counters.received += 1
                 self.counters.received_bytes += n
-            out.append(Received(pkt, (addr[0], addr[1]), t))
+            out.append(Received(pkt, addr if len(addr) == 2 else (addr[0], addr[1]), t))
         return out
 
     def accept(self, r: Received, *, commit: bool = True) -> bool:

@@ -46,6 +46,7 @@ from __future__ import annotations
 
 import inspect
 import math
+import operator
 import time
 from dataclasses import dataclass
 from typing import Callable
@@ -597,16 +598,19 @@ class TopRuntime:
         if decim:
             s = self.station.st[0].item()  # one call for the whole record; field access on it costs ~0.5 us each
             p = self.station.p[0]
-            i = _TRACE_IDX
+            head = _TRACE_HEAD(s)
             self._trace.write((
-                t_s, s[i[0]], s[i[1]], s[i[2]], s[i[3]], t_s - s[i[4]],
-                sense.x_m[0], sense.x_m[1], sense.x_m[2], *[s[j] for j in i[5:]],
-                p["clock_offset_s"], p["clock_synced"], *[s[j] for j in _TRACE_IDX_TAIL],
+                t_s, head[0], head[1], head[2], head[3], t_s - head[4],
+                sense.x_m[0], sense.x_m[1], sense.x_m[2], *_TRACE_MID(s),
+                p["clock_offset_s"], p["clock_synced"], *_TRACE_TAIL(s),
             ))
-        if decim and self._ranges is not None:
-            rg = sense.ranges_m
-            if len(rg) and np.isfinite(rg).any():
-                self._ranges.write((t_s, *rg))
+            if self._ranges is not None:
+                rg = sense.ranges_m
+                if len(rg):
+                    # plain Python on a handful of values: a numpy reduction on them costs ~8 us
+                    vals = rg.tolist() if hasattr(rg, "tolist") else list(rg)
+                    if any(map(math.isfinite, vals)):
+                        self._ranges.write((t_s, *vals))
         if t_s >= self._next_state_s:
             self._next_state_s = t_s + 0.1
             log.write_json(TOPIC_TOP_STATE, self.snapshot())
@@ -665,6 +669,9 @@ _TRACE_IDX = tuple(_TOP_IDX[n] for n in ("status", "armed", "have_cmd", "cmd_seq
                                           "fx", "fy", "fz", "fn_meas_n", "pen_m", "in_contact", "k_est_n_per_m",
                                           "plane_valid", "d_m"))
 _TRACE_IDX_TAIL = tuple(_TOP_IDX[n] for n in ("ref_x", "ref_y", "ref_z", "ref_valid", "gap_s"))
+_TRACE_HEAD = operator.itemgetter(*_TRACE_IDX[:5])  # gathers from the state tuple in one C call
+_TRACE_MID = operator.itemgetter(*_TRACE_IDX[5:])
+_TRACE_TAIL = operator.itemgetter(*_TRACE_IDX_TAIL)
 
 
 def key_line(psk: bytes) -> str:

@@ -165,14 +165,14 @@ class LinkTally:
     video: StreamCounter = field(default_factory=StreamCounter)
 
     def add_rows(self, rows: np.ndarray) -> None:
-        for r in rows:
-            t = int(r[M.F_TYPE])
+        # two plain-Python columns: indexing numpy rows one by one costs microseconds per tick
+        for t, seq in zip(rows[:, M.F_TYPE].tolist(), rows[:, M.F_SEQ].tolist()):
             if t == M.MSG_TELEMETRY:
-                self.telemetry.add(r[M.F_SEQ])
+                self.telemetry.add(seq)
             elif t == M.MSG_STIFFNESS or t == M.MSG_PLANE:
-                self.model.add(r[M.F_SEQ])
+                self.model.add(seq)
             elif t == M.MSG_VIDEO:
-                self.video.add(r[M.F_SEQ])
+                self.video.add(seq)
 
     def reset_backward(self) -> None:
         for c in (self.telemetry, self.model, self.video):
@@ -204,6 +204,8 @@ class ModelTracker:
         self._seq[:] = -1.0
 
     def add_rows(self, rows: np.ndarray) -> None:
+        if M.MSG_STIFFNESS not in rows[:, M.F_TYPE].tolist():
+            return  # most ticks: telemetry only (no numpy row indexing)
         n = self.cells.shape[0]
         for r in rows:
             if int(r[M.F_TYPE]) != M.MSG_STIFFNESS:

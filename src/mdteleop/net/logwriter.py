@@ -18,15 +18,29 @@ import signal
 import struct
 import sys
 
+FRAME_SIZE = 4  # the little-endian u32 length prefix of every frame (mcaplog.FRAME)
 
-def _read_exact(f, n: int) -> bytes | None:
+
+def _frames(fd: int, chunk: int = 1 << 20):
+    """The frames' bodies in the order written, read from ``fd`` in chunks of up to ``chunk``
+    bytes (whatever the pipe holds: one read per batch of the parent's queue, not two per
+    frame); ends at end-of-file (a frame cut short by the parent's end is dropped)."""
     buf = bytearray()
-    while len(buf) < n:
-        chunk = f.read(n - len(buf))
-        if not chunk:
-            return None
-        buf += chunk
-    return bytes(buf)
+    size = FRAME_SIZE
+    while True:
+        data = os.read(fd, chunk)
+        if not data:
+            return
+        buf += data
+        off, n = 0, len(buf)
+        while off + size <= n:
+            length = int.from_bytes(buf[off : off + size], "little")
+            end = off + size + length
+            if end > n:
+                break
+            yield bytes(buf[off + size : end])
+            off = end
+        del buf[:off]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -41,20 +55,13 @@ def main(argv: list[str] | None = None) -> int:
     from mdteleop.net import mcaplog as L
 
     fd = int(args[0])
-    f_in = sys.stdin.buffer
     logger = None
     topics: dict[int, str] = {}  # channel id of the parent -> topic
     records: dict[int, tuple] = {}  # channel id -> (encoder, values struct)
     row_values = struct.Struct(f"<{L.MSG_LEN}d")
     row_head = struct.Struct("<Hq")
     try:
-        while True:
-            head = _read_exact(f_in, L.FRAME.size)
-            if head is None:
-                break
-            body = _read_exact(f_in, L.FRAME.unpack(head)[0])
-            if body is None:
-                break
+        for body in _frames(sys.stdin.fileno()):
             op = body[0]
             if op == L.OP_ROW and logger is not None:
                 ch, t = row_head.unpack_from(body, 1)

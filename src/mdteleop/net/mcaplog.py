@@ -21,6 +21,7 @@ from __future__ import annotations
 import atexit
 import json
 import math
+import operator
 import os
 import struct
 import threading
@@ -387,9 +388,16 @@ def _make_row_encoder(cls: type):
             i += 1
     # the dataclass lists seq, t_send_s first: row fields 1 and 2
     keys = [f'"{name}":' for name, _, _ in parts]
+    # the usual row (every value finite): one %-format of the values gathered by one C call;
+    # %r is repr (the shortest round-trip form json.dumps writes), %d is str(int(v))
+    spec = {"float": "%r", "int": "%d", "bool": "%s", "v3": "[%r,%r,%r]"}
+    template = "{" + ",".join(key + spec[kind] for key, (_, kind, _) in zip(keys, parts)) + "}"
+    idx = [j + c for _, kind, j in parts for c in (range(3) if kind == "v3" else (0,))]
+    gather = operator.itemgetter(*idx)
+    bools = [n for n, (_, kind, _) in enumerate(p for p in parts for _ in (range(3) if p[1] == "v3" else (0,)))
+             if kind == "bool"]
 
-    def encode(r) -> tuple[bytes, int | None]:
-        vals = r.tolist() if hasattr(r, "tolist") else r
+    def encode_any(vals) -> str:
         out = []
         for key, (_, kind, j) in zip(keys, parts):
             if kind == "float":
@@ -401,9 +409,22 @@ def _make_row_encoder(cls: type):
                 out.append(key + ("true" if vals[j] != 0.0 else "false"))
             else:  # v3
                 out.append(key + "[" + _num(vals[j]) + "," + _num(vals[j + 1]) + "," + _num(vals[j + 2]) + "]")
+        return "{" + ",".join(out) + "}"
+
+    def encode(r) -> tuple[bytes, int | None]:
+        vals = r.tolist() if hasattr(r, "tolist") else r
+        args = gather(vals)
+        if all(map(math.isfinite, args)):
+            if bools:
+                args = list(args)
+                for n in bools:
+                    args[n] = "true" if args[n] != 0.0 else "false"
+            text = template % tuple(args)
+        else:  # NaN/Inf: null (and an int field's NaN too)
+            text = encode_any(vals)
         pub_s = vals[2]
         pub = int(pub_s * 1e9) if math.isfinite(pub_s) and 0 <= pub_s < 1.8e10 else None  # u64 ns
-        return ("{" + ",".join(out) + "}").encode(), pub
+        return text.encode(), pub
 
     return encode
 

@@ -23,7 +23,8 @@ as three processes on 127.0.0.1 at ``--rate`` (default 4 kHz) with their MCAP lo
 trial of that length (a press held until its end), and prints each station's loop
 statistics: missed ticks, step cost, longest gap, shortest interval between ticks and the
 longest burst (consecutive ticks less than half a period apart: a catch-up burst after a
-stall would be as long as the stall in ticks).
+stall would be as long as the stall in ticks), and the CPU each process and log writer
+took during the run (sampled from ``/proc`` on Linux).
 
     python benchmarks/bench_rt.py [--seconds 3] [--realtime] [--disable-gc] [--log-rate 1000]
     python benchmarks/bench_rt.py --processes 60 [--rate 4000]
@@ -226,6 +227,60 @@ def bench_seal(n: int) -> None:
               f"open+decode {t_open / 1e3:6.2f} us  per datagram")
 
 
+class _CpuSampler:
+    """Samples the CPU time [s] (user + system, ``/proc``) of processes and of their children
+    (the log writers) twice a second in a thread; :meth:`shares` gives each one's CPU between
+    the first and the last sample as a fraction of one core. Linux only (elsewhere: nothing)."""
+
+    def __init__(self) -> None:
+        import threading
+
+        self.names: dict[int, str] = {}
+        self.first: dict[str, tuple[float, float]] = {}
+        self.last: dict[str, tuple[float, float]] = {}
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._tick = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
+
+    def add(self, pid: int, name: str) -> None:
+        self.names[pid] = name
+
+    def _cpu(self, pid: int) -> float | None:
+        try:
+            f = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            return None
+        return (int(f[11]) + int(f[12])) / self._tick  # utime, stime (fields 14, 15)
+
+    def _sample(self) -> None:
+        now = time.monotonic()
+        for pid, name in list(self.names.items()):
+            pids = {name: pid}
+            try:
+                kids = Path(f"/proc/{pid}/task/{pid}/children").read_text().split()
+            except OSError:
+                kids = []
+            pids.update({f"{name} log writer": int(k) for k in kids})
+            for n, q in pids.items():
+                c = self._cpu(q)
+                if c is not None:
+                    self.first.setdefault(n, (now, c))
+                    self.last[n] = (now, c)
+
+    def _run(self) -> None:
+        while not self._stop.wait(0.5):
+            self._sample()
+
+    def start(self) -> None:
+        if Path("/proc/self/stat").exists():
+            self._thread.start()
+
+    def shares(self) -> dict[str, float]:
+        self._stop.set()
+        return {n: (self.last[n][1] - c0) / (self.last[n][0] - t0) for n, (t0, c0) in self.first.items()
+                if self.last[n][0] - t0 > 1.0}
+
+
 def bench_processes(seconds: float, rate_hz: float) -> None:
     """``mdteleop top``, ``relay`` and ``op`` as three processes at ``rate_hz`` for one trial of
     ``seconds``, with MCAP logs; prints each station's loop statistics."""
@@ -256,14 +311,19 @@ def bench_processes(seconds: float, rate_hz: float) -> None:
                 time.sleep(0.05)
             raise SystemExit(f"{name} did not start:\n{(d / f'{name}.err').read_text()}")
 
+        cpu = _CpuSampler()
         try:
-            start("top", "top", "--listen", "127.0.0.1:0", "--once", "--log", str(d / "top.mcap"), *common)
+            cpu.add(start("top", "top", "--listen", "127.0.0.1:0", "--once", "--log", str(d / "top.mcap"), *common).pid, "TOP")
             top_port = port("top", "listening on 127.0.0.1:")
-            start("relay", "relay", "--listen", "127.0.0.1:0", "--to", f"127.0.0.1:{top_port}", "--delay", "100ms")
+            cpu.add(start("relay", "relay", "--listen", "127.0.0.1:0", "--to", f"127.0.0.1:{top_port}",
+                          "--delay", "100ms").pid, "relay")
             relay_port = port("relay", "relay 127.0.0.1:")
             op = start("op", "op", "--connect", f"127.0.0.1:{relay_port}", "--log", str(d / "op.mcap"),
                        "--json", str(d / "op.json"), "--quiet", *common)
+            cpu.add(op.pid, "OP")
+            cpu.start()
             op.wait(seconds + 120.0)
+            shares = cpu.shares()
             procs[0].wait(30.0)
         finally:
             for p in reversed(procs):
@@ -281,12 +341,18 @@ def bench_processes(seconds: float, rate_hz: float) -> None:
         print(f"OP + TOP + relay processes at {rate_hz:g} Hz, trial {seconds:g} s (valid {res['runtime']['valid']}, "
               f"phase {res['runtime']['phase']}; OP log dropped {op_log.get('dropped', 'n/a')})")
         for name, st in (("OP", res["runtime"]["loop"]), ("TOP", top_stats)):
+            if not st or "ticks" not in st:
+                print(f"  {name:3s} no loop statistics (its log has no /rt/stats: incomplete or not finished)")
+                continue
             n = st["ticks"] + st["missed"]
             print(f"  {name:3s} {st['ticks']} ticks, {st['missed']} missed ({100.0 * st['missed'] / max(1, n):.3f} %), "
                   f"step cost p50 {st['cost_p50_us']:.1f} p99 {st['cost_p99_us']:.1f} us, lateness p99 "
                   f"{st['lateness_p99_us']:.1f} us, longest gap {st.get('gap_max_ms', float('nan')):.2f} ms, "
                   f"shortest interval {st.get('interval_min_us', float('nan')):.1f} us (period {1e6 / rate_hz:.0f} us), "
                   f"longest burst {st.get('burst_max', 'n/a')}")
+        # what the processes took of the machine while the trial ran (a 2-core machine has 200 %)
+        print("  CPU [% of one core]: " + ", ".join(f"{n} {100.0 * v:.1f}" for n, v in sorted(shares.items()))
+              + f"; sum {100.0 * sum(shares.values()):.1f} of {100 * (os.cpu_count() or 1)}")
 
 
 def main() -> None:

@@ -11,8 +11,16 @@ condition ``--runs`` times:
 
 Prints per condition the OP loop's period jitter p99, missed ticks, step cost p50/p99 and
 longest gap (from ``op --json``, median over the runs), and for ``browser`` the console's
-added display latency (OP receive -> draw, p50/p95 over every frame drawn after the first
-second) and the CPU share of the console process (utime + stime over the run's wall time).
+added display latency (OP receive -> the frame handed to the browser's compositor, p50/p95
+over every frame drawn after the first second, and by stage), the CPU share of the console
+process (utime + stime over the run's wall time) and of every process on the machine while
+the browser draws (who competes for the two cores), and the page's clock offset estimate
+with its bound (half the best ping round trip): page and process share one host's clock.
+
+The end of the display latency is when a task the page posts right after its draw calls
+runs: after that frame's style, layout, paint and commit (and, for a WebGL canvas under
+software compositing, the read-back), so the frame has reached the compositor. The
+compositor's own work and the display's refresh come after it and are not measured.
 Target: jitter p99 and missed ticks with a browser within 20 % of ``console``; latency p95 at
 most one refresh + 10 ms (26.7 ms at 60 Hz).
 
@@ -59,6 +67,35 @@ def _cpu_s(pid: int) -> float | None:
         return None
 
 
+def _cpu_all() -> dict[int, tuple[float, str]]:
+    """CPU time [s] and command line of every process."""
+    out = {}
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+                cpu = _cpu_s(int(d.name))
+            except OSError:
+                continue
+            if cpu is not None:
+                out[int(d.name)] = (cpu, cmd)
+    return out
+
+
+PROC_KINDS = (("mdteleop.console.server", "console"), (" op ", "op"), (" top ", "top"), (" relay ", "relay"),
+              ("--type=renderer", "browser: renderer"), ("--type=gpu-process", "browser: GPU process"),
+              ("--type=", "browser: other"), ("chrom", "browser: main"), ("playwright", "playwright driver"))
+
+
+def _cpu_diff(a: dict, b: dict, wall_s: float) -> dict[str, float]:
+    """CPU share [1 = one core] per kind of process between two :func:`_cpu_all` snapshots."""
+    agg: dict[str, float] = {}
+    for pid, (cpu, cmd) in b.items():
+        kind = next((name for key, name in PROC_KINDS if key in cmd), "other")
+        agg[kind] = agg.get(kind, 0.0) + cpu - a.get(pid, (0.0, ""))[0]
+    return {k: v / wall_s for k, v in agg.items() if v > 0}
+
+
 def _console_pid(op_pid: int) -> int | None:
     for d in Path("/proc").iterdir():
         if d.name.isdigit():
@@ -85,6 +122,7 @@ def run_op(tmp: Path, key: str, port: int, cond: str, i: int, browser) -> dict:
         if browser is not None:
             page = browser.new_page(viewport={"width": 1280, "height": 800}, bypass_csp=True)
             page.goto(url)
+    procs0 = (_cpu_all(), time.monotonic()) if page is not None else None
     last = None
     while op.poll() is None:
         if cond != "none":
@@ -96,7 +134,8 @@ def run_op(tmp: Path, key: str, port: int, cond: str, i: int, browser) -> dict:
                 last = (_cpu_s(cpid), time.monotonic())
         if page is not None:
             try:
-                out["paints"] = page.evaluate("mdt.paints.slice()")
+                out["paints"], out["offset"] = page.evaluate("[mdt.paints.slice(), [mdt.offsetMs, mdt.rttMs]]")
+                out["procs"] = _cpu_diff(procs0[0], _cpu_all(), time.monotonic() - procs0[1])
             except Exception:  # noqa: BLE001 - the page may be closing with the OP
                 pass
         time.sleep(0.5)
@@ -153,17 +192,23 @@ def main() -> None:
         ps = [q for q in r.get("paints", []) if q.get("t_op_recv")]
         if ps:
             t_first = ps[0]["t_paint"]
-            lat += [q["t_paint"] - q["t_op_recv"] for q in ps if q["t_paint"] > t_first + 1000]
+            lat += [q["t_presented"] - q["t_op_recv"] for q in ps if q["t_paint"] > t_first + 1000 and q.get("t_presented")]
     if lat:
         lat = np.array(lat)
-        print(f"\nconsole added display latency (OP receive -> draw), {len(lat)} frames: p50 {np.median(lat):.1f} ms, "
-              f"p95 {np.percentile(lat, 95):.1f} ms (target <= 26.7 ms)")
+        print(f"\nconsole added display latency (OP receive -> frame at the compositor), {len(lat)} frames: "
+              f"p50 {np.median(lat):.1f} ms, p95 {np.percentile(lat, 95):.1f} ms (target <= 26.7 ms)")
         stages(results)
+    for r in results:
+        if "procs" in r:
+            print(f"\nCPU share while the browser draws (run of {r['cond']}; 100 % = one of {os.cpu_count()} cores): "
+                  + ", ".join(f"{k} {100 * v:.0f} %" for k, v in sorted(r["procs"].items(), key=lambda kv: -kv[1])))
+        if r.get("offset") and r["offset"][1] is not None:
+            print(f"page clock offset estimate {r['offset'][0]:+.2f} ms (bound +-{r['offset'][1] / 2:.2f} ms)")
 
 
 STAGES = (("OP receive -> console process", "t_op_recv", "t_feed"), ("console process -> WebSocket send", "t_feed", "t_send"),
           ("WebSocket send -> page receive", "t_send", "t_page_recv"), ("page receive -> next frame", "t_page_recv", "t_paint"),
-          ("frame -> draw calls issued", "t_paint", "t_drawn"))
+          ("frame -> draw calls issued", "t_paint", "t_drawn"), ("draw calls -> compositor", "t_drawn", "t_presented"))
 
 
 def stages(results: list[dict]) -> None:

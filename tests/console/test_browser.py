@@ -138,7 +138,8 @@ def test_drag_lowers_the_master_until_contact_and_the_delayed_scene_shows_it(bro
                 break
         assert pg.evaluate("mdt.state.fn") > 0.5  # the OP renders the contact force
         assert float(pg.get_attribute("#forcebar", "data-force")) > 0.5
-        assert pg.evaluate("parseFloat(document.getElementById('forcefill').style.height)") > 3.0
+        bar = "document.getElementById('forcefill').getBoundingClientRect().height / document.getElementById('forcebar').clientHeight"
+        pg.wait_for_function(f"{bar} > 0.03", timeout=5000)  # the bar shows it (drawn at the next refresh)
         # the video lags by the round trip: the scene shows the touch after the force
         pg.wait_for_function("mdt.state.video.contact && mdt.sceneContact", timeout=10000)
         img = _shot(pg, "console-contact.png")

@@ -18,7 +18,7 @@ function setClass(id, cls, on) {
   const k = id + ":c:" + cls;
   if (shown.get(k) !== on) { shown.set(k, on); $(id).classList.toggle(cls, on); }
 }
-const STATUS_EVERY_MS = 100;  // status texts are refreshed at 10 Hz, the force bar at every refresh
+const STATUS_EVERY_MS = 100;  // status texts (and the force in N) are refreshed at 10 Hz, the force bar at every refresh
 const PLOT_EVERY_MS = 50;
 const HISTORY_S = 5.0;          // force plot window [s]
 const KEY_REPEAT_MS = 100;      // held keys are re-sent this often (the device stops if they stop coming)
@@ -37,6 +37,9 @@ let pendingState = null, drawnVideoSeq = null, imageSeq = 0;
 let forceT = [], forceF = [];
 let lastForceT = -Infinity, plotDirty = false, lastPlotAt = 0, lastStatusAt = 0;
 let audio = null;
+// frames drawn whose hand-over to the compositor is still to be stamped (see frame())
+const presentQueue = [], presentChannel = new MessageChannel();
+presentChannel.port1.onmessage = () => { const p = presentQueue.shift(); if (p) p.t_presented = serverNowMs(); };
 
 // ---------- connection
 
@@ -230,7 +233,13 @@ function frame() {
   if (scene && !mdt.imageMode) {
     const ms = scene.render();
     const last = mdt.paints[mdt.paints.length - 1];
-    if (last && last.t_paint === tPaint) last.t_drawn = serverNowMs();  // the draw calls are issued
+    if (last && last.t_paint === tPaint) {
+      last.t_drawn = serverNowMs();  // the draw calls are issued
+      // a task posted now runs after this frame's rendering steps (style, layout, paint, commit and, with
+      // a software compositor, the WebGL read-back): when it runs the frame has gone to the compositor
+      presentQueue.push(last);
+      presentChannel.port2.postMessage(0);
+    }
     mdt.sceneContact = scene.contact;
     if (ms) { mdt.renderMs.push(ms); if (mdt.renderMs.length > 120) mdt.renderMs.shift(); }
   }
@@ -268,8 +277,7 @@ function renderState(s) {
   const fmax = (mdt.config && mdt.config.f_max_n) || 10;
   const fn = s.fn || 0;
   const over = fn > lim;
-  setText("forcenum", fmt(fn));
-  setStyle("forcefill", "height", `${Math.min(100, (100 * fn) / fmax).toFixed(1)}%`);
+  setStyle("forcefill", "transform", `scaleY(${Math.min(1, fn / fmax).toFixed(3)})`);
   setStyle("forcelimit", "bottom", `${Math.min(100, (100 * lim) / fmax).toFixed(1)}%`);
   setClass("forcebar", "over", over);
   setClass("forcepanel", "over", over);
@@ -277,6 +285,7 @@ function renderState(s) {
   const now = performance.now();
   if (now - lastStatusAt < STATUS_EVERY_MS) return;
   lastStatusAt = now;
+  setText("forcenum", fmt(fn));  // a number changing at every refresh cannot be read (and costs a layout each time)
   setText("forcelimittext", `${lim} N`);
   setText("forcepeak", fmt(peakRecent()));
   setText("delay", s.delay ? `${(s.delay * 1e3).toFixed(0)} ms` : "—");
@@ -589,7 +598,7 @@ function statsLoop() {
 }
 
 window.addEventListener("DOMContentLoaded", () => {
-  try { scene = new RemoteScene($("scene")); } catch (e) { showMessage("WebGL is not available: the scene cannot be drawn"); }
+  try { scene = new RemoteScene($("scene")); } catch (e) { showMessage("This browser cannot draw the scene (no 2D canvas)"); }
   makePlot();
   setupInput();
   setupLocal();

@@ -68,6 +68,52 @@ def test_keys_move_at_exactly_the_page_velocity_and_stop_when_not_repeated():
     assert v == (0.0, 0.0, 0.0)
 
 
+def _press_keys(dev, feed, velocity, k, ticks, dt):
+    """Hold keys at ``velocity`` against a wall z = 0 of stiffness ``k`` [N/m] rendered by the test
+    (the page repeats the key state every 100 ms); returns the forces [N] and positions [m]."""
+    p = feed.pointer
+    p.keys, p.velocity_m_per_s = True, velocity
+    forces, xs = [], []
+    for i in range(ticks):
+        if i % 100 == 0:
+            p.seq += 1
+        x = dev.read()[0]
+        f = max(0.0, -k * x[2])
+        dev.output(0.0, (0.0, 0.0, f), DISPLAY)
+        forces.append(f)
+        xs.append(x)
+    return np.array(forces), np.array(xs)
+
+
+@pytest.mark.parametrize("v, k", [(0.10, 2500.0), (0.35, 2500.0), (0.10, 100.0)])
+def test_held_keys_push_with_the_press_force_instead_of_driving_the_handle_into_the_object(v, k):
+    sc, feed, dev = _device()
+    f_press = sc.operator.f_target_n
+    forces, xs = _press_keys(dev, feed, (0.0, 0.0, -v), k, 3000, sc.dt_s)
+    assert forces.max() > 0.9 * f_press  # it touched and pressed
+    assert forces.max() <= f_press + k * v * sc.dt_s + 1e-9  # no overshoot to the device's 10 N
+    assert forces[-1] == pytest.approx(f_press, rel=0.01)  # the press holds at F_press
+    # free space before the touch: exactly the key velocity
+    z = xs[:, 2]
+    assert z[0] - z[50] == pytest.approx(v * 50 * sc.dt_s, rel=1e-9)
+    # sliding along the surface while pressing keeps the key speed along it
+    fs2, xs2 = _press_keys(dev, feed, (v, 0.0, -v), k, 150, sc.dt_s)  # (within the workspace)
+    assert (xs2[-1, 0] - xs2[0, 0]) / (149 * sc.dt_s) == pytest.approx(v, rel=1e-6)
+    assert fs2.max() <= f_press + k * v * sc.dt_s + 1e-9
+    # the up key lifts at once at the key speed
+    fs3, xs3 = _press_keys(dev, feed, (0.0, 0.0, v), k, 200, sc.dt_s)
+    assert fs3[-1] == 0.0 and xs3[-1, 2] - xs3[-2, 2] == pytest.approx(v * sc.dt_s)
+
+
+def test_a_stiffer_model_under_a_held_key_pushes_the_handle_back_to_the_press_force():
+    sc, feed, dev = _device(key_press_force_n=1.0)
+    _press_keys(dev, feed, (0.0, 0.0, -0.1), 500.0, 3000, sc.dt_s)  # held at 1 N, 2 mm deep
+    forces, _ = _press_keys(dev, feed, (0.0, 0.0, -0.1), 2500.0, 500, sc.dt_s)  # the model jumps to 25 N/cm
+    assert forces[0] == pytest.approx(5.0, rel=0.01)
+    assert forces[-1] == pytest.approx(1.0, rel=0.01)
+    assert all(b <= a + 1e-9 for a, b in zip(forces, forces[1:]))  # backs off without oscillating
+
+
 def test_released_handle_is_pushed_out_and_the_force_decays_to_zero():
     sc, feed, dev = _device()
     k = 2500.0  # [N/m] a wall at z = 0 rendered by the test
@@ -117,3 +163,5 @@ def test_done_after_release_following_a_touch():
 def test_bad_parameters_are_refused():
     with pytest.raises(ValueError, match="v_max_m_per_s"):
         PointerDevice(Scenario(), v_max_m_per_s=math.nan)
+    with pytest.raises(ValueError, match="key_press_force_n"):
+        PointerDevice(Scenario(), key_press_force_n=0.0)

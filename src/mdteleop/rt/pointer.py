@@ -16,11 +16,23 @@ How browser input (60-240 Hz, irregular) becomes a 1 kHz signal:
   velocity is the ramp's (piecewise constant, no differentiation noise), and the added
   lag is one input period (about 16 ms at 60 Hz). Extrapolating instead would overshoot
   into the object at every stop of the hand.
-* **Arrow keys: constant velocity, integrated here.** While keys are held the handle moves
-  at exactly the page's velocity (the target speeds of Experiment A: 5, 10, 20, 35 cm/s),
-  one ``dt`` per tick, whatever the browser's event timing. The page repeats the key state
-  every 100 ms; when no repeat came for :attr:`PointerDevice.KEY_HOLD_S` (a frozen page) the
-  handle stops.
+* **Arrow keys: constant velocity in free space, a bounded push in contact.** While keys
+  are held the handle moves at exactly the page's velocity (the target speeds of Experiment
+  A: 5, 10, 20, 35 cm/s), one ``dt`` per tick, whatever the browser's event timing. The
+  page repeats the key state every 100 ms; when no repeat came for
+  :attr:`PointerDevice.KEY_HOLD_S` (a frozen page) the handle stops. A key is a hand that
+  pushes, not a motor that drives the handle through the object: the part of the key
+  velocity that goes into the rendered force ``F`` is scaled by ``1 - |F| / F_press``
+  (``key_press_force_n``, default the simulated operator's target force
+  ``operator.f_target_n``, 2 N: half of Experiment B's 4 N limit), so the handle slows
+  as the force rises, holds where the force is ``F_press`` and backs off when the model
+  stiffens under it (at most at the key speed); along the surface it keeps the key
+  speed. Without this a key held at 10 cm/s for a human reaction time (0.15-0.3 s) goes
+  2-3 cm into the object and the force saturates at the device's maximum (10 N). The
+  force approaches ``F_press`` with the time constant ``F_press / (k v)`` (8 ms at
+  25 N/cm and 10 cm/s), without overshoot while ``k v dt / F_press < 1`` (up to
+  57 N/cm at 35 cm/s); it exceeds ``F_press`` by at most ``k v dt`` (the force is that of
+  the previous tick). Released keys leave the handle where it is (the press holds).
 * **Before the trial starts** (the TOP not yet armed) the handle stays at the start
   position whatever the page sends, like the simulated device: a robot that is not following
   yet must not find the master somewhere else (MDT's rule 2 would then hide the surface).
@@ -64,7 +76,8 @@ class PointerDevice(HapticDevice):
     handle's fastest motion; ``release_damping_n_s_per_m`` [N s/m] of the released handle
     (stable while ``k dt / b < 2``: up to 10^4 N/m at 1 kHz for 5 N s/m);
     ``end_after_release_s`` [s] or None; ``depth_below_m`` [m] how far under the object's
-    surface the handle may go.
+    surface the handle may go; ``key_press_force_n`` [N] the force held arrow keys push with
+    at most (None: ``sc.operator.f_target_n``).
     """
 
     name = "pointer"
@@ -73,8 +86,12 @@ class PointerDevice(HapticDevice):
     KEY_HOLD_S = 0.3  # [s] held keys not repeated for this long stop the handle
 
     def __init__(self, sc: Scenario, feed=None, *, v_max_m_per_s: float = 0.5, release_damping_n_s_per_m: float = 5.0,
-                 end_after_release_s: float | None = 0.5, depth_below_m: float = 0.15) -> None:
-        for name, v in (("v_max_m_per_s", v_max_m_per_s), ("release_damping_n_s_per_m", release_damping_n_s_per_m)):
+                 end_after_release_s: float | None = 0.5, depth_below_m: float = 0.15,
+                 key_press_force_n: float | None = None) -> None:
+        if key_press_force_n is None:
+            key_press_force_n = sc.operator.f_target_n
+        for name, v in (("v_max_m_per_s", v_max_m_per_s), ("release_damping_n_s_per_m", release_damping_n_s_per_m),
+                        ("key_press_force_n", key_press_force_n)):
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name}={v} must be finite and > 0")
         if end_after_release_s is not None and not (math.isfinite(end_after_release_s) and end_after_release_s >= 0):
@@ -91,6 +108,7 @@ class PointerDevice(HapticDevice):
         self.hi = np.array([half, half, half])
         self.v_max = float(v_max_m_per_s)
         self.b_release = float(release_damping_n_s_per_m)
+        self.f_press = float(key_press_force_n)
         self.end_after_release_s = end_after_release_s
         self.feed = feed
         self.x = self.start_m.copy()
@@ -137,7 +155,7 @@ class PointerDevice(HapticDevice):
                 self._ramp_left = 0
                 self._seq = p.seq
                 if self._ticks_since_input * self.dt_s <= self.KEY_HOLD_S:
-                    self._move(np.asarray(p.velocity_m_per_s, dtype=np.float64))
+                    self._move(self._key_velocity(np.asarray(p.velocity_m_per_s, dtype=np.float64)))
                 else:
                     self.v[:] = 0.0
             else:
@@ -198,6 +216,18 @@ class PointerDevice(HapticDevice):
         self.x += v * self.dt_s
         self._clamp()
         self.v = (self.x - before) / self.dt_s
+
+    def _key_velocity(self, v: np.ndarray) -> np.ndarray:
+        """Key velocity [m/s] after the rendered force's push-back (module docstring: a bounded push)."""
+        f = self._force
+        fn = float(np.linalg.norm(f))
+        if fn <= 0.0:
+            return v
+        u = f / fn  # out of the object
+        v_in = -float(v @ u)  # key speed into the force
+        if v_in <= 0.0:
+            return v  # moving away or along: the key speed as it is
+        return v + u * (v_in * min(fn / self.f_press, 2.0))
 
     def _release(self) -> None:
         """The handle let go: pushed out by the rendered force against a damper."""

@@ -82,3 +82,33 @@ def test_top_flags_are_checked_before_anything_starts(tmp_path, monkeypatch, arg
     r = CliRunner().invoke(app, ["top", "--listen", "127.0.0.1:0", "--key", str(key), "--duration", "1s", *args])
     assert r.exit_code == 2, r.output
     assert needle in r.output and len(r.output.strip().splitlines()) == 1
+
+
+def test_the_camera_colours_the_areas_with_the_session_s_stiffness():
+    """A session with another object stiffness: the TOP's snapshots carry it and the worker's
+    renderer colours the areas so (pale = soft, dark = hard), as the TOP's own scene."""
+    import struct
+
+    from mdteleop.mujoco.camera import SNAPSHOT, MujocoRender
+    from mdteleop.mujoco.scene import _area_rgba, area_geoms
+
+    sc = Scenario()
+    try:
+        cam = MujocoRender(160, 120, sc)
+    except BackendUnavailable as e:  # pragma: no cover - depends on the machine's OpenGL
+        pytest.skip(str(e))
+    rb = MujocoRobot(sc)
+    q = rb.world.data.qpos[:7].tolist()
+    imgs = []
+    try:
+        for k in (100.0, 2500.0):
+            _, img, _ = cam.render(SNAPSHOT.pack(1, time.time_ns(), *q) + struct.pack("<d", k))
+            imgs.append(img.astype(float))
+            g = area_geoms(cam.model)
+            assert len(g) == 1 and np.allclose(cam.model.geom_rgba[g[0]], _area_rgba(k))
+    finally:
+        cam.close()
+    diff = imgs[0] - imgs[1]
+    changed = np.abs(diff).sum(axis=2) > 30
+    assert changed.sum() > 20  # the area's patch is on the image and changed colour
+    assert diff[changed].mean() > 30  # the hard object's patch is darker

@@ -26,7 +26,7 @@ from mdteleop.rt.cameras import CameraBackend
 from mdteleop.rt.devices import BackendUnavailable
 
 JPEG_QUALITY = 80
-SNAPSHOT = struct.Struct("<IQ7d")  # frame index, capture time [ns, wall clock], q [rad]
+SNAPSHOT = struct.Struct("<IQ7d")  # frame index, capture time [ns, wall clock], q [rad]; then the areas' stiffness [N/m]
 
 
 def mujoco_feed(sc, robot, width: int = 640, height: int = 480, quality: int = JPEG_QUALITY):
@@ -38,7 +38,9 @@ def mujoco_feed(sc, robot, width: int = 640, height: int = 480, quality: int = J
     feed = CameraFeed("mujoco", width=width, height=height, fps=sc.world.fps, quality=quality, scenario=sc, env=env)
 
     def capture(frame_index: int, t_capture_s: float, qpos) -> None:
-        feed.trigger(SNAPSHOT.pack(int(frame_index), time.time_ns(), *(float(v) for v in qpos[:7])))
+        ks = robot.area_stiffness_n_per_m  # the session's object: the worker colours its areas
+        feed.trigger(SNAPSHOT.pack(int(frame_index), time.time_ns(), *(float(v) for v in qpos[:7]))
+                     + struct.pack(f"<{len(ks)}d", *ks))
 
     robot.set_capture_hook(capture)
     return feed
@@ -73,14 +75,22 @@ class MujocoRender(CameraBackend):
         flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
         flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
         self.cam = self.model.camera(scene.camera).id
+        self._areas = b""
 
     def capture(self, frame_no: int):
         raise NotImplementedError("the MuJoCo camera renders the TOP's snapshots (triggered)")
 
     def render(self, snapshot: bytes):
-        idx, t_ns, *q = SNAPSHOT.unpack(snapshot)
+        idx, t_ns, *q = SNAPSHOT.unpack_from(snapshot)
+        areas = snapshot[SNAPSHOT.size:]
+        if areas != self._areas and len(areas) % 8 == 0:  # a session with another object stiffness
+            from mdteleop.mujoco.scene import set_area_colours
+
+            self._areas = areas
+            set_area_colours(self.model, struct.unpack(f"<{len(areas) // 8}d", areas))
         self.data.qpos[:7] = q
         self._mj.mj_kinematics(self.model, self.data)
+        self._mj.mj_camlight(self.model, self.data)  # the camera's pose (mj_kinematics leaves it at the origin)
         self.renderer.update_scene(self.data, camera=self.cam)
         return idx, self.renderer.render(), t_ns
 

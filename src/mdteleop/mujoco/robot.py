@@ -3,9 +3,14 @@
 :class:`MujocoRobot` implements ``rt.robots.RobotBackend`` on ``mujoco.world.MujocoWorld``:
 the TOP runtime reads its sensors and applies the station's force each tick, in real time,
 one MuJoCo step of ``dt_s`` per tick that runs (a missed tick pauses the world, as with the
-built-in simulated robot). Each new operator session restarts the trial from the
-scenario's start with the scenario's seed (``new_trial``), so a networked run is the trial
-``simulate --world mujoco`` runs. ``safe_stop`` engages the brakes (gravity compensation
+built-in simulated robot). Each new operator session restarts the trial from the start of
+the scenario the session proposed (and the TOP accepted) with its seed (``new_trial``): its
+object stiffness, noise, slave and sensor parameters, so a networked run is the trial
+``simulate --world mujoco`` runs for that scenario. A session whose scene is the one built
+(``scene.scene_key``: the same geometry, start and rate; the stiffness only colours the
+areas) reuses the compiled scene; another geometry rebuilds it at the session's start,
+while the robot is in safe stop (tens of milliseconds: the loop counts missed ticks), and the
+camera, which renders the scene it built at start, keeps the TOP's own geometry. ``safe_stop`` engages the brakes (gravity compensation
 and joint damping, whatever is commanded) until the next trial.
 
 Options: a camera (``mujoco.camera.MujocoCamera``) renders the world's captured frames;
@@ -40,9 +45,11 @@ class MujocoRobot(RobotBackend):
         from mdteleop.mujoco import require
 
         require()
+        from mdteleop.mujoco.scene import scene_key
         from mdteleop.mujoco.world import MujocoWorld
 
         self.sc = sc
+        self._scene_key = scene_key(sc)
         scratch = MujocoWorld(sc, np.random.default_rng(0))
         scratch.sense(0)  # compile (or load from numba's cache) the world's code before any real-time loop
         scratch.actuate((0.0, 0.0, 0.0))
@@ -74,13 +81,31 @@ class MujocoRobot(RobotBackend):
         """Engage the brakes: gravity compensation and joint damping only, until the next trial."""
         self.world.brake()
 
-    def new_trial(self, tick: int) -> None:
-        """Restart the world from the scenario's start (arm at rest in its start configuration,
-        sensors and camera counting from this tick, noise from the scenario's seed)."""
+    @property
+    def area_stiffness_n_per_m(self) -> list[float]:
+        """The object's area stiffness of the current trial [N/m] (the camera colours the areas so)."""
+        return [float(k) for k in self.sc.world.areas]
+
+    def new_trial(self, tick: int, sc: Scenario | None = None) -> None:
+        """Restart the world from the start of the session's scenario ``sc`` (default: the last
+        one): arm at rest in its start configuration, sensors and camera counting from this
+        tick, the object's stiffness and the noise (its seed) of that scenario."""
+        from mdteleop.mujoco.scene import build_scene, scene_key, set_area_colours
         from mdteleop.mujoco.world import MujocoWorld
 
+        if sc is not None:
+            self.sc = sc
+        scene = self.world.scene
+        key = scene_key(self.sc)
+        if key != self._scene_key:  # another geometry: build its scene (the robot is in safe stop)
+            scene = build_scene(self.sc)
+            self._scene_key = key
+            if self.viewer is not None:  # the viewer shows the model it was opened with
+                self.viewer.close()
+                self.viewer = None
+        set_area_colours(scene.model, self.sc.world.areas)
         viewer_data = self.world.data if self.viewer is not None else None
-        self.world = MujocoWorld(self.sc, scene=self.world.scene)
+        self.world = MujocoWorld(self.sc, scene=scene)
         if viewer_data is not None:  # the viewer shows the data it was opened with
             self.world.data = viewer_data
             self.world.reset()

@@ -24,6 +24,7 @@ The controller's posture task holds the arm near that start configuration.
 
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import dataclass
 from importlib import resources
@@ -75,6 +76,32 @@ def _area_rgba(k: float) -> list[float]:
     s = min(max(math.log(k / K_SOFT) / math.log(K_HARD / K_SOFT), 0.0), 1.0) if k > 0 else 0.0
     soft, hard = np.array([0.93, 0.66, 0.62]), np.array([0.42, 0.08, 0.08])
     return [*(soft + s * (hard - soft)).tolist(), 1.0]
+
+
+def scene_key(sc: Scenario) -> str:
+    """What :func:`build_scene` builds from ``sc``, except the areas' stiffness (only their
+    colour in the scene, :func:`set_area_colours`): two scenarios with the same key share one
+    compiled scene."""
+    w = sc.world
+    return json.dumps({"dt_s": sc.dt_s, "normal": list(w.normal), "offset_m": w.offset_m, "n_areas": len(w.areas),
+                       "grid": [float(v) for v in R._area_grid(sc)], "start": [float(v) for v in R.task_geometry(sc)[1]]},
+                      sort_keys=True)
+
+
+def area_geoms(model) -> list[int]:
+    """Geom ids of the stiffness areas' coloured patches, in area order."""
+    out = []
+    while True:
+        try:
+            out.append(model.geom(f"area{len(out)}").id)
+        except KeyError:
+            return out
+
+
+def set_area_colours(model, stiffness_n_per_m) -> None:
+    """Colour the areas' patches of a compiled scene for these stiffness values [N/m] (as built)."""
+    for g, k in zip(area_geoms(model), stiffness_n_per_m):
+        model.geom_rgba[g] = _area_rgba(float(k))
 
 
 def _quat(rot: np.ndarray) -> list[float]:

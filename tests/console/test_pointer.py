@@ -114,6 +114,29 @@ def test_a_stiffer_model_under_a_held_key_pushes_the_handle_back_to_the_press_fo
     assert all(b <= a + 1e-9 for a, b in zip(forces, forces[1:]))  # backs off without oscillating
 
 
+def test_after_the_keys_are_released_a_stiffening_model_pushes_the_handle_back_to_the_press_force():
+    sc, feed, dev = _device()
+    f_press = sc.operator.f_target_n
+    _press_keys(dev, feed, (0.0, 0.0, -0.1), 500.0, 2000, sc.dt_s)  # pressed with the prior: 5 N/cm
+    p = feed.pointer
+    p.seq += 1
+    p.keys, p.velocity_m_per_s = False, (0.0, 0.0, 0.0)  # the key is released
+    z_held = dev.read()[0][2]
+    dev.output(0.0, (0.0, 0.0, -500.0 * z_held), DISPLAY)
+    for _ in range(200):  # the press holds: the handle stays
+        z = dev.read()[0][2]
+        dev.output(0.0, (0.0, 0.0, -500.0 * z), DISPLAY)
+    assert z == pytest.approx(z_held, abs=1e-6) and -500.0 * z == pytest.approx(f_press, rel=0.01)
+    forces = []
+    for _ in range(300):  # the measured stiffness replaces the prior: 25 N/cm under the still hand
+        z = dev.read()[0][2]
+        forces.append(-2500.0 * z)
+        dev.output(0.0, (0.0, 0.0, forces[-1]), DISPLAY)
+    assert forces[1] > 2 * f_press  # the model jump
+    assert forces[-1] == pytest.approx(f_press, rel=0.01)  # and the hand yields to it
+    assert all(b <= a + 1e-9 for a, b in zip(forces[1:], forces[2:]))
+
+
 def test_released_handle_is_pushed_out_and_the_force_decays_to_zero():
     sc, feed, dev = _device()
     k = 2500.0  # [N/m] a wall at z = 0 rendered by the test

@@ -32,7 +32,12 @@ How browser input (60-240 Hz, irregular) becomes a 1 kHz signal:
   force approaches ``F_press`` with the time constant ``F_press / (k v)`` (8 ms at
   25 N/cm and 10 cm/s), without overshoot while ``k v dt / F_press < 1`` (up to
   57 N/cm at 35 cm/s); it exceeds ``F_press`` by at most ``k v dt`` (the force is that of
-  the previous tick). Released keys leave the handle where it is (the press holds).
+  the previous tick). Released keys leave the handle where it is (the press holds), but
+  the hand still yields to a force above ``F_press`` (the model stiffening under the
+  handle when the TOP's measured stiffness replaces the prior: MMT's and MDT's model jump):
+  the handle moves out with ``(|F| - F_press) / release_damping`` until the force is
+  ``F_press`` again. A drag is a position (the handle goes where the pointer goes, as a
+  mouse does) and is not limited so.
 * **Before the trial starts** (the TOP not yet armed) the handle stays at the start
   position whatever the page sends, like the simulated device: a robot that is not following
   yet must not find the master somewhere else (MDT's rule 2 would then hide the surface).
@@ -122,6 +127,7 @@ class PointerDevice(HapticDevice):
         self._ramp_to = self.x.copy()
         self._ramp_left = 0  # ticks
         self._ticks_since_input = 0
+        self._hand_holds = False  # the last input was keys: the hand holds the handle (yields above f_press)
         self._started = False
         self._touched = False
         self._free_ticks = 0
@@ -154,18 +160,23 @@ class PointerDevice(HapticDevice):
             if p.keys:
                 self._ramp_left = 0
                 self._seq = p.seq
+                self._hand_holds = True
                 if self._ticks_since_input * self.dt_s <= self.KEY_HOLD_S:
                     self._move(self._key_velocity(np.asarray(p.velocity_m_per_s, dtype=np.float64)))
                 else:
-                    self.v[:] = 0.0
+                    self._yield()
             else:
                 if p.seq != self._seq:
                     self._seq = p.seq
                     if p.dragging:
+                        self._hand_holds = False
                         self._new_target(np.asarray(p.target_m, dtype=np.float64), p.t_recv_s)
                     else:
                         self._ramp_left = 0
-                self._ramp_tick()
+                if self._hand_holds:
+                    self._yield()
+                else:
+                    self._ramp_tick()
         x, v = self.x, self.v
         return (float(x[0]), float(x[1]), float(x[2])), (float(v[0]), float(v[1]), float(v[2]))
 
@@ -228,6 +239,17 @@ class PointerDevice(HapticDevice):
         if v_in <= 0.0:
             return v  # moving away or along: the key speed as it is
         return v + u * (v_in * min(fn / self.f_press, 2.0))
+
+    def _yield(self) -> None:
+        """Keys released (or not repeated) in contact: the hand holds the handle where it is but
+        yields to a force above ``f_press`` (a model that stiffened under it), against the
+        release damper, so the force returns to ``f_press`` (time constant ``b / k``)."""
+        f = self._force
+        fn = float(np.linalg.norm(f))
+        if fn > self.f_press:
+            self._move(f * ((fn - self.f_press) / (fn * self.b_release)))
+        else:
+            self.v[:] = 0.0
 
     def _release(self) -> None:
         """The handle let go: pushed out by the rendered force against a damper."""

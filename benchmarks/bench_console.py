@@ -133,13 +133,13 @@ def run_op(tmp: Path, key: str, port: int, cond: str, i: int, browser) -> dict:
             elif _cpu_s(cpid) is not None:
                 last = (_cpu_s(cpid), time.monotonic())
         if page is not None:
-            try:
-                out["paints"], out["offset"] = page.evaluate("[mdt.paints.slice(), [mdt.offsetMs, mdt.rttMs]]")
-                out["procs"] = _cpu_diff(procs0[0], _cpu_all(), time.monotonic() - procs0[1])
-            except Exception:  # noqa: BLE001 - the page may be closing with the OP
-                pass
+            out["procs"] = _cpu_diff(procs0[0], _cpu_all(), time.monotonic() - procs0[1])
         time.sleep(0.5)
     if page is not None:
+        # read once, after the trial: the page keeps its last 600 frames (20 s at 30 fps, the trial
+        # is about 7 s), and reading them while it draws would take the page's main thread from
+        # the frames being measured
+        out["paints"], out["offset"] = page.evaluate("[mdt.paints.slice(), [mdt.offsetMs, mdt.rttMs]]")
         page.close()
     if cpid is not None and last is not None and cpu0 is not None:
         out["console_cpu"] = (last[0] - cpu0) / (last[1] - t0)

@@ -84,16 +84,19 @@ def _cpu_all() -> dict[int, tuple[float, str]]:
 
 PROC_KINDS = (("mdteleop.console.server", "console"), (" op ", "op"), (" top ", "top"), (" relay ", "relay"),
               ("--type=renderer", "browser: renderer"), ("--type=gpu-process", "browser: GPU process"),
-              ("--type=", "browser: other"), ("chrom", "browser: main"), ("playwright", "playwright driver"))
+              ("--type=", "browser: other"), ("chrom", "browser: main"), ("playwright", "playwright driver"),
+              ("bench_console.py", "this benchmark"))
 
 
 def _cpu_diff(a: dict, b: dict, wall_s: float) -> dict[str, float]:
     """CPU share [1 = one core] per kind of process between two :func:`_cpu_all` snapshots."""
     agg: dict[str, float] = {}
     for pid, (cpu, cmd) in b.items():
-        kind = next((name for key, name in PROC_KINDS if key in cmd), "other")
+        kind = next((name for key, name in PROC_KINDS if key in cmd), None)
+        if kind is None:  # someone else's work on the machine: named, it says why a run is slower
+            kind = "other: " + (" ".join(Path(w).name if w.startswith("/") else w for w in cmd.split()[:3])[:40] or "kernel")
         agg[kind] = agg.get(kind, 0.0) + cpu - a.get(pid, (0.0, ""))[0]
-    return {k: v / wall_s for k, v in agg.items() if v > 0}
+    return {k: v / wall_s for k, v in agg.items() if v / wall_s >= 0.005}
 
 
 def _console_pid(op_pid: int) -> int | None:

@@ -8,7 +8,7 @@ station status, with the browser's pointer as an optional master device.
   token, the Origin check, validation and rate limits of what a page sends;
 * :mod:`mdteleop.console.local`: ``mdteleop console``, OP (pointer) + TOP (simulated
   world) + delay emulator on one machine, one trial after another;
-* ``static/``: the page (three.js scene, uPlot force plot, vendored with their licences).
+* ``static/``: the page (the scene on a 2D canvas, the uPlot force plot vendored with its licence).
 
 Architecture and the reasons for it: ``docs/console.md``.
 """

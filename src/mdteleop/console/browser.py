@@ -1,8 +1,8 @@
 """A headless Chromium on the console, for the browser tests, the benchmark and screenshots.
 
 Uses the ``playwright`` package (the ``dev`` extra) with the system's Chromium (Debian's
-``chromium`` package; Playwright's own browser downloads are not used). Software WebGL
-(SwiftShader) works headless.
+``chromium`` package; Playwright's own browser downloads are not used), headless and
+without a GPU (the page draws its scene on a 2D canvas).
 
     python -m mdteleop.console.browser URL out.png [--width 1280 --height 800 --wait 3]
 """

@@ -311,7 +311,7 @@ function renderState(s) {
   setClass("trialstate", "running", s.phase === "running");
 }
 
-// Software-rendered WebGL (no GPU) costs per pixel: when refreshes come late, draw the scene at
+// A canvas drawn without a GPU costs per pixel: when refreshes come late, draw the scene at
 // a lower resolution (the browser scales it up) rather than showing frames late.
 const RES_STEPS = [1, 0.75, 0.5];
 let resStep = 0, frameTimes = [], lastFrameAt = 0, lastResChange = 0;

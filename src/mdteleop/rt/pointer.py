@@ -28,7 +28,7 @@ How browser input (60-240 Hz, irregular) becomes a 1 kHz signal:
   as the force rises, holds where the force is ``F_press`` and backs off when the model
   stiffens under it (at most at the key speed); along the surface it keeps the key
   speed. Without this a key held at 10 cm/s for a human reaction time (0.15-0.3 s) goes
-  2-3 cm into the object and the force saturates at the device's maximum (10 N). The
+  1.5-3 cm into the object and the force saturates at the device's maximum (10 N). The
   force approaches ``F_press`` with the time constant ``F_press / (k v)`` (8 ms at
   25 N/cm and 10 cm/s), without overshoot while ``k v dt / F_press < 1`` (up to
   57 N/cm at 35 cm/s); it exceeds ``F_press`` by at most ``k v dt`` (the force is that of

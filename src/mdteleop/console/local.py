@@ -169,6 +169,25 @@ async def spawn_child(workdir: Path, name: str, args: list[str], pattern: str | 
     raise failure(f"{name} did not start within {START_TIMEOUT_S:g} s")
 
 
+def local_top_args(key: Path | str, *extra: str) -> list[str]:
+    """Arguments of a loopback ``mdteleop top`` that serves many sessions: no scenario flags,
+    so every trial's (or study round's) OP proposes its session in the handshake
+    (:mod:`mdteleop.rt.session`) and the TOP keeps only its own limits. Wait for
+    :data:`TOP_READY` (group 1: the port)."""
+    return ["top", "--listen", "127.0.0.1:0", "--key", str(key), *extra]
+
+
+def local_relay_args(to: str, round_trip_s: float) -> list[str]:
+    """Arguments of a loopback ``mdteleop relay`` to ``to`` (HOST:PORT) with half of the round
+    trip ``round_trip_s`` [s] each way. Wait for :data:`RELAY_READY` (group 1: the port)."""
+    half = f"{round_trip_s / 2 * 1e3:g}ms"
+    return ["relay", "--listen", "127.0.0.1:0", "--to", to, "--delay-forward", half, "--delay-backward", half]
+
+
+TOP_READY = r"listening on 127\.0\.0\.1:(\d+)"
+RELAY_READY = r"relay 127\.0\.0\.1:(\d+) <->"
+
+
 class LocalConsole:
     """The trial manager behind ``mdteleop console`` (the ``controller`` of the console server)."""
 
@@ -250,22 +269,19 @@ class LocalConsole:
         if "top" in need or self.top is None:
             if self.top is not None:
                 await self.top.stop()
-            # no scenario flags: every trial's OP proposes its session (rt.session); the TOP keeps its limits
-            args = ["top", "--listen", "127.0.0.1:0", "--key", str(self.key), "--camera", self.camera, *self._top_extra]
+            args = local_top_args(self.key, "--camera", self.camera, *self._top_extra)
             args += self._common()  # the same rate and frame rate on both sides
             self.top_starts += 1
             if self.keep:
                 args += ["--log", str(self.workdir / f"top-{self.top_starts:03d}.mcap")]
-            self.top, m = await self._spawn("top", args, r"listening on 127\.0\.0\.1:(\d+)")
+            self.top, m = await self._spawn("top", args, TOP_READY)
             self.top_port = int(m.group(1))
             need.add("relay")
         if "relay" in need or self.relay is None:
             if self.relay is not None:
                 await self.relay.stop()
-            half = f"{s.delay_ms / 2:g}ms"
-            self.relay, m = await self._spawn("relay", ["relay", "--listen", "127.0.0.1:0", "--to", f"127.0.0.1:{self.top_port}",
-                                                        "--delay-forward", half, "--delay-backward", half],
-                                              r"relay 127\.0\.0\.1:(\d+) <->")
+            self.relay, m = await self._spawn("relay", local_relay_args(f"127.0.0.1:{self.top_port}", s.delay_ms * 1e-3),
+                                              RELAY_READY)
             self.relay_port = int(m.group(1))
         self._running_settings = s
 

@@ -47,7 +47,7 @@ from pathlib import Path
 from typing import Any
 
 from mdteleop.config import Scenario
-from mdteleop.console.local import Child, spawn_child
+from mdteleop.console.local import RELAY_READY, TOP_READY, Child, local_relay_args, local_top_args, spawn_child
 from mdteleop.experiments.trial import COUNT_METRICS, FLAG_METRICS, flatten_metrics
 from mdteleop.sim.metrics import FORCE_LIMIT_N
 
@@ -321,8 +321,7 @@ class LiveParticipant:
             self.say(f"study: the TOP ended ({self.top.last_error()}); starting it again")
         k = 1 + len(list(sd.beh.glob(f"sub-{sd.participant}_task-{sd.experiment}_desc-top*_top.mcap")))
         log = sd.name(f"desc-top{k:02d}_top.mcap")
-        self.top, m = await self._spawn("top", ["top", "--listen", "127.0.0.1:0", "--key", str(self.key),
-                                                "--log", str(log), *self._common()], r"listening on 127\.0\.0\.1:(\d+)")
+        self.top, m = await self._spawn("top", local_top_args(self.key, "--log", str(log), *self._common()), TOP_READY)
         self.top_starts += 1
         self.top_address = f"127.0.0.1:{m.group(1)}"
         sd.journal({"event": "top", "log": log.name, "address": self.top_address})
@@ -354,10 +353,7 @@ class LiveParticipant:
             target = await self._ensure_top(sd)
             delay = float(entry["delay_s"])
             if delay > 0.0 or self.check.connect is not None:
-                half = f"{delay / 2 * 1e3:g}ms"
-                relay, m = await self._spawn("relay", ["relay", "--listen", "127.0.0.1:0", "--to", target,
-                                                       "--delay-forward", half, "--delay-backward", half],
-                                             r"relay 127\.0\.0\.1:(\d+) <->")
+                relay, m = await self._spawn("relay", local_relay_args(target, delay), RELAY_READY)
                 children.append(relay)
                 target = f"127.0.0.1:{m.group(1)}"
             op_end, con_end = F.socket_pair()

@@ -27,6 +27,7 @@ import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
+from mdteleop.experiments import BATCH_SIZE
 from mdteleop.experiments import trial as T
 from mdteleop.experiments.run import (
     ExperimentA,
@@ -111,7 +112,8 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--repetitions", type=int, default=20)
     parser.add_argument("--subjects", type=int, default=100)
-    parser.add_argument("--batch-size", type=int, default=1)
+    parser.add_argument("--batch-size", type=int, default=None,
+                        help=f"trials per task (default: the CLI's, {BATCH_SIZE} on workers)")
     parser.add_argument("--flush-every", type=float, default=0.5, help="seconds")
     parser.add_argument("--profile", action="store_true")
     args = parser.parse_args()

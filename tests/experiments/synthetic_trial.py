@@ -107,3 +107,13 @@ def sometimes_missing_trial(cfg: dict) -> dict:
     if cfg["seed"] % 2:
         metrics.update(asynchrony_s=None, shift_at_contact_m=None, contact=None)
     return metrics
+
+
+def wide_trial(cfg: dict) -> dict:
+    """As many float metrics as a real trial returns (~130), from ``cfg["seed"]`` (the
+    sweep's memory test: results of this size must not pile up in the parent)."""
+    values = np.random.default_rng(cfg["seed"]).random(WIDE_METRICS)
+    return {f"metric_{i:03d}": float(v) for i, v in enumerate(values)}
+
+
+WIDE_METRICS = 130

@@ -21,6 +21,7 @@ from typing import Optional
 
 import typer
 
+from mdteleop.experiments import BATCH_SIZE
 from mdteleop.units import parse_quantity
 
 __all__ = ["experiment_app", "register"]
@@ -144,7 +145,7 @@ def _terminate_as_interrupt() -> Iterator[None]:
         signal.signal(signal.SIGTERM, previous)
 
 
-def _execute(spec, out: Path, workers: Optional[int], dask: Optional[str], batch_size: int,
+def _execute(spec, out: Path, workers: Optional[int], dask: Optional[str], batch_size: Optional[int],
              flush: float, progress: bool, quiet: bool, summary: Callable,
              force: bool) -> None:
     from mdteleop.experiments.outdir import OutDirError, prepare_out_dir
@@ -247,7 +248,8 @@ def _common(out, workers, dask, seed, batch_size, flush_every):
         raise _BadInput(f"--workers {workers} and --dask {dask}: give one of them")
     if seed < 0:
         raise _BadInput(f"--seed: must be >= 0, got {seed}")
-    _count(batch_size, "--batch-size", MAX_BATCH)
+    if batch_size is not None:
+        _count(batch_size, "--batch-size", MAX_BATCH)
     flush = _one(flush_every, "time", "--flush-every")
     if flush < 0:
         raise _BadInput(f"--flush-every: must be >= 0, got {flush_every!r}")
@@ -371,7 +373,8 @@ _METHODS = typer.Option(None, help="methods to run, any of mmt,mdt,mdt-dt (defau
 _EXTENDED = typer.Option(False, "--extended", help="add mdteleop's extension mdt-dt (shift over "
                                                    "T̂d + Δt + margin) beside the paper's methods")
 _FPS = typer.Option("30", help="camera frame rate, e.g. '30fps'")
-_BATCH = typer.Option(1, help="trials per executor task")
+_BATCH = typer.Option(None, help=f"trials per executor task [default: {BATCH_SIZE} on workers, 1 serially]",
+                      show_default=False)
 _FLUSH = typer.Option("0.5s", help="write finished trials at least this often (0: after "
                                    "every trial); all are written on exit or Ctrl-C")
 _NO_PROGRESS = typer.Option(False, "--no-progress", help="no progress bar")
@@ -402,7 +405,7 @@ def experiment_a(
     workers: Optional[int] = _WORKERS,
     dask: Optional[str] = _DASK,
     seed: int = _SEED,
-    batch_size: int = _BATCH,
+    batch_size: Optional[int] = _BATCH,
     flush_every: str = _FLUSH,
     no_progress: bool = _NO_PROGRESS,
     quiet: bool = _QUIET,
@@ -465,7 +468,7 @@ def experiment_b(
     workers: Optional[int] = _WORKERS,
     dask: Optional[str] = _DASK,
     seed: int = _SEED,
-    batch_size: int = _BATCH,
+    batch_size: Optional[int] = _BATCH,
     flush_every: str = _FLUSH,
     no_progress: bool = _NO_PROGRESS,
     quiet: bool = _QUIET,

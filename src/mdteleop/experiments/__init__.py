@@ -11,3 +11,10 @@ prediction of the shift-limit compromise), :mod:`~mdteleop.experiments.findings`
 paper's claims against the simulated results, the Table-2 proxy) and
 :mod:`~mdteleop.experiments.paper` (the paper's published numbers).
 """
+
+BATCH_SIZE = 16
+"""Trials per executor task of ``mdteleop experiment a|b`` and
+:func:`~mdteleop.experiments.run.run_experiment`: a trial takes 1-3 ms and each task costs
+the parent process ~0.5 ms (pickling, futures, bookkeeping) on the cores the workers need,
+so 16 trials per task keep that below 5 %; the last tasks of a sweep leave a worker idle
+for at most ~50 ms. Results do not depend on it."""

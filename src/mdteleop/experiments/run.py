@@ -24,6 +24,7 @@ from pydantic import ValidationError
 
 from mdteleop.config import METHOD_LABELS, OpConfig, TopConfig, first_error
 
+from . import BATCH_SIZE
 from .outdir import prepare_out_dir
 from .paper import PAPER_COMPROMISE_LIMITS_M, for_delay
 from .protocols import (
@@ -398,7 +399,7 @@ def run_experiment(
     executor: cf.Executor | None = None,
     *,
     progress: bool = True,
-    batch_size: int = 1,
+    batch_size: int | None = None,
     flush_s: float = 0.5,
     force: bool = False,
 ) -> ExperimentRun:
@@ -412,7 +413,9 @@ def run_experiment(
     executor, worker count, ``batch_size`` and ``flush_s`` (see
     :func:`~mdteleop.experiments.sweep.run_sweep`; finished trials are written within
     ``flush_s`` seconds and on any exit). With an executor, one trial first runs in this
-    process (:func:`warm_up`); ``wall_s`` includes it.
+    process (:func:`warm_up`); ``wall_s`` includes it. ``batch_size`` None:
+    :data:`~mdteleop.experiments.BATCH_SIZE` trials per task with an executor, 1 serially
+    (no task to amortize there, and an interrupted batch loses only its running trial).
     """
     out = Path(out_dir)
     conditions = spec.conditions()
@@ -422,6 +425,8 @@ def run_experiment(
     t0 = time.perf_counter()
     if executor is not None and before < len(conditions):
         warm_up(conditions[0])
+    if batch_size is None:
+        batch_size = 1 if executor is None else BATCH_SIZE
     trials = run_sweep(conditions, run_condition, out, executor, progress,
                        batch_size=batch_size, flush_s=flush_s)
     wall = time.perf_counter() - t0

@@ -69,7 +69,9 @@ import pandas as pd
 import pyarrow.parquet as pq
 
 __all__ = [
+    "DEFAULT_MAX_PENDING",
     "DEFAULT_SORT",
+    "MAX_PENDING",
     "PARTS_DIR",
     "TRIAL_ID",
     "TRIALS_FILE",
@@ -104,6 +106,12 @@ DEFAULT_SORT: tuple[str, ...] = (
     "limit_m",
 )
 """Columns (those present) that order the consolidated table; ``trial_id`` breaks ties."""
+
+DEFAULT_MAX_PENDING = 64
+"""Default submission window of :func:`run_sweep` (batches in flight): enough to keep a
+few dozen workers busy, a few MB of conditions and results in the parent."""
+MAX_PENDING = 65_536
+"""Upper bound of ``max_pending``."""
 
 _PART_PREFIX = "part-"
 _PART_SUFFIX = ".parquet"
@@ -491,8 +499,10 @@ def executor_for(
 # --------------------------------------------------------------------------- driver
 
 
-def _batches(todo: list[tuple[str, dict]], batch_size: int) -> list[list[tuple[str, dict]]]:
-    return [todo[i : i + batch_size] for i in range(0, len(todo), batch_size)]
+def _batches(todo: list[tuple[str, dict]], batch_size: int) -> Iterator[list[tuple[str, dict]]]:
+    # a generator: with the submission window, batches are cut only as they are submitted
+    for i in range(0, len(todo), batch_size):
+        yield todo[i : i + batch_size]
 
 
 class _Writer:
@@ -541,7 +551,7 @@ def _run_serial(trial_fn, batches, writer: _Writer) -> None:
         writer.flush()
 
 
-def _run_executor(trial_fn, batches, writer: _Writer, executor) -> None:
+def _run_executor(trial_fn, batches, writer: _Writer, executor, max_pending: int) -> None:
     try:
         pickle.dumps(trial_fn)
     except Exception as exc:
@@ -552,12 +562,20 @@ def _run_executor(trial_fn, batches, writer: _Writer, executor) -> None:
     # finished futures arrive on a queue (a done-callback each): one step per completion,
     # where waiting on the set of pending futures costs a pass over all of them every time
     finished: queue.SimpleQueue = queue.SimpleQueue()
-    futures = {}
-    for batch in batches:
-        future = executor.submit(_run_batch, trial_fn, batch)
-        futures[future] = batch
-        future.add_done_callback(finished.put)
-    pending = set(futures)
+    # at most max_pending batches are submitted and not yet collected: the parent holds
+    # max_pending futures (with their conditions and, once done, their results) whatever
+    # the number of trials, instead of one per batch of the whole sweep
+    pending: dict[cf.Future, list[tuple[str, dict]]] = {}
+
+    def submit_next() -> None:
+        batch = next(batches, None)
+        if batch is not None:
+            future = executor.submit(_run_batch, trial_fn, batch)
+            pending[future] = batch
+            future.add_done_callback(finished.put)
+
+    for _ in range(max_pending):
+        submit_next()
     failure: TrialError | None = None
     try:
         while pending:
@@ -565,13 +583,12 @@ def _run_executor(trial_fn, batches, writer: _Writer, executor) -> None:
                 future = finished.get(timeout=writer.due_in())
             except queue.Empty:  # the collected trials are due to be written
                 future = None
-            if future is not None and future in pending:
-                pending.discard(future)  # cancelled ones too: they never complete
-            if future is not None and not future.cancelled():
+            # a cancelled future calls back too, after it left ``pending``: it is skipped
+            batch = pending.pop(future, None) if future is not None else None
+            if batch is not None:
                 try:
                     outcomes = future.result()
                 except Exception as exc:  # the worker itself failed (crash, pickling, ...)
-                    batch = futures[future]
                     tid, condition = batch[0]
                     failure = failure or TrialError(
                         f"worker failed with {type(exc).__name__}: {exc} while running a "
@@ -584,11 +601,13 @@ def _run_executor(trial_fn, batches, writer: _Writer, executor) -> None:
                 else:
                     writer.add(outcomes)
                     failure = failure or _first_failure(outcomes, by_id)
+                if failure is None:
+                    submit_next()
             if writer.due_in() == 0.0:
                 writer.flush()
             if failure is not None:
                 # keep waiting only for batches already running: they finish and persist
-                pending = {future for future in pending if not future.cancel()}
+                pending = {f: b for f, b in pending.items() if not f.cancel()}
     finally:
         for future in pending:
             future.cancel()
@@ -607,6 +626,7 @@ def run_sweep(
     batch_size: int = 1,
     sort_by: Sequence[str] = DEFAULT_SORT,
     flush_s: float = 0.0,
+    max_pending: int = DEFAULT_MAX_PENDING,
 ) -> pd.DataFrame:
     """Run ``trial_fn`` once per condition and return the consolidated trial table.
 
@@ -635,6 +655,12 @@ def run_sweep(
         and write them at most ``flush_s`` seconds after the first of them finished, and
         whenever the sweep ends (normally, by a failure or by Ctrl-C); a hard kill can
         lose the trials of the last ``flush_s`` seconds. Results do not depend on it.
+    max_pending:
+        Batches submitted to ``executor`` and not yet collected, at most (1 to
+        :data:`MAX_PENDING`; default :data:`DEFAULT_MAX_PENDING`). The parent's memory
+        for the running sweep is bounded by it, not by the number of trials; it should
+        be a few times the executor's worker count so that no worker waits for work.
+        Results do not depend on it.
 
     Returns
     -------
@@ -657,6 +683,9 @@ def run_sweep(
     if (isinstance(flush_s, bool) or not isinstance(flush_s, (int, float))
             or not math.isfinite(flush_s) or flush_s < 0.0):
         raise ValueError(f"flush_s must be a finite number >= 0, got {flush_s!r}")
+    if (isinstance(max_pending, bool) or not isinstance(max_pending, int)
+            or not 1 <= max_pending <= MAX_PENDING):
+        raise ValueError(f"max_pending must be an int from 1 to {MAX_PENDING}, got {max_pending!r}")
     if executor is not None and not isinstance(executor, cf.Executor):
         raise ValueError(
             f"executor must be a concurrent.futures.Executor or None, got {executor!r}"
@@ -675,5 +704,5 @@ def run_sweep(
         if executor is None:
             _run_serial(trial_fn, batches, writer)
         else:
-            _run_executor(trial_fn, batches, writer, executor)
+            _run_executor(trial_fn, batches, writer, executor, max_pending)
     return _consolidate(out, parts, conds, sort_by)

@@ -1,8 +1,9 @@
 """Simulated network channel for one stream in one direction (SPEC §4).
 
 Delay, jitter (Gaussian, with or without reordering), loss (independent Bernoulli or
-bursty Gilbert-Elliott), duplication; all draws from the channel's own seeded
-``numpy.random.Generator``, so the same seed gives the same run.
+bursty Gilbert-Elliott), duplication; all draws from the channel's own seeded random
+stream (a ``numpy.random.Generator`` or a ``sim.rng`` stream state), so the same seed
+gives the same run.
 
 Implementation: a timing wheel of ``W`` slots (one per tick, ``W`` a power of two larger
 than the longest delay in ticks, so a tick's slot is ``tick & (W - 1)``) with up to ``B``
@@ -33,6 +34,7 @@ from numba import njit
 
 from mdteleop.core.messages import MSG_LEN
 from mdteleop.core.records import make_record
+from mdteleop.sim.rng import draw_normal, draw_random
 
 CHANNEL_PARAMS = np.dtype([
     ("delay_ticks", "f8"),  # base one-way delay [ticks]
@@ -91,14 +93,6 @@ def channel_params(delay_s: float, dt_s: float, jitter_s: float = 0.0, reorder: 
     return p
 
 
-def channel_draws(params: np.ndarray) -> bool:
-    """Whether a channel with ``params`` ever draws from its generator in
-    :func:`channel_send` (jitter, loss, bursts or duplication); a channel that does not
-    may be given any generator, e.g. one shared stand-in."""
-    q = params[0]
-    return bool(q["jitter_ticks"] > 0.0 or q["loss"] > 0.0 or q["burst"] != 0 or q["duplicate"] > 0.0)
-
-
 @njit(cache=True, error_model="numpy", inline="always")
 def _enqueue(st, wheel, count, at_tick: int, last_tick: int, src: np.ndarray, i: int) -> int:
     """Put row ``src[i]`` in the slot of ``at_tick``, or of the first later tick up to
@@ -126,7 +120,7 @@ def channel_send(p, st, wheel, count, rng, tick: int, src: np.ndarray, i: int) -
     s.sent += 1
     # loss
     if q.burst != 0:
-        u = rng.random()
+        u = draw_random(rng)
         if s.bad != 0:
             if u < q.p_bad_good:
                 s.bad = 0
@@ -135,18 +129,18 @@ def channel_send(p, st, wheel, count, rng, tick: int, src: np.ndarray, i: int) -
         pl = q.loss_bad if s.bad != 0 else q.loss
     else:
         pl = q.loss
-    if pl > 0.0 and rng.random() < pl:
+    if pl > 0.0 and draw_random(rng) < pl:
         s.lost += 1
         return
     copies = 1
-    if q.duplicate > 0.0 and rng.random() < q.duplicate:
+    if q.duplicate > 0.0 and draw_random(rng) < q.duplicate:
         copies = 2
         s.duplicated += 1
     w = wheel.shape[0]
     for _ in range(copies):
         dl = q.delay_ticks
         if q.jitter_ticks > 0.0:
-            dl += q.jitter_ticks * rng.normal()
+            dl += q.jitter_ticks * draw_normal(rng)
         d_int = int(math.floor(dl + 0.5))
         if d_int < 1:
             d_int = 1  # this tick's slot was delivered already: the next tick at the earliest

@@ -25,6 +25,7 @@ from numba import njit
 
 from mdteleop.core.records import make_record
 from mdteleop.core.ring import ring_next, ring_wrap
+from mdteleop.sim.rng import draw_normal
 from mdteleop.sim.world import device_integrate
 
 PH_IDLE = 0
@@ -120,7 +121,7 @@ def _start_touch(s, rng, weber_force: float) -> None:
     s.sxx = 0.0
     s.sxy = 0.0
     s.f_max_touch_n = 0.0
-    s.bias = weber_force * rng.normal() if weber_force > 0.0 else 0.0
+    s.bias = weber_force * draw_normal(rng) if weber_force > 0.0 else 0.0
 
 
 @njit(cache=True, error_model="numpy")
@@ -132,7 +133,7 @@ def _identify(s, q, rng, categories: np.ndarray) -> tuple[float, float]:
     if n < 10.0 or not (den > 0.0):
         return math.nan, math.nan
     slope = (n * s.sxy - s.sx * s.sy) / den
-    k = slope * (1.0 + q.weber_stiffness * rng.normal())
+    k = slope * (1.0 + q.weber_stiffness * draw_normal(rng))
     if not (k > 0.0):
         return k, categories[0]
     best = categories[0]

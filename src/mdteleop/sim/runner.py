@@ -20,8 +20,10 @@ t = k dt (before the integrations), and the forces and states the tick computed.
 A message sent at tick k with a delay of D ticks is handled at tick k + D, so the
 round trip of an echo is exactly D_f + D_b ticks.
 
-Randomness: one ``numpy.random.Generator`` per component (channels, world sensors,
-operator), spawned from the scenario seed; the same seed gives identical output.
+Randomness: one random stream per component (channels, world sensors, operator), the
+streams of ``numpy.random.default_rng`` spawned from the scenario seed, held as state
+arrays (``sim.rng.trial_streams``: no Generator objects to pass into compiled code); the
+same seed gives identical output.
 """
 
 from __future__ import annotations
@@ -43,6 +45,7 @@ from mdteleop.sim import channel as C
 from mdteleop.sim import metrics as SM
 from mdteleop.sim import operator as O
 from mdteleop.sim import world as W
+from mdteleop.sim.rng import trial_streams
 from mdteleop.stations import op as OPS
 from mdteleop.stations import top as TOPS
 
@@ -339,9 +342,6 @@ def top_cells(sc: Scenario) -> np.ndarray:
     return TOPS.new_cells(len(sc.world.areas), reported)
 
 
-_NO_DRAWS = np.random.default_rng(0)  # the generator of channels that never draw (never drawn from)
-
-
 def packet_counts(chans) -> dict[str, dict[str, int]]:
     """Per stream (M.STREAM_NAMES order), the packets a trial's channels sent, received, lost,
     duplicated and had no room for."""
@@ -363,12 +363,8 @@ def run_trial(sc: Scenario, record: bool = True) -> TrialResult:
     dt = sc.dt_s
     n_ticks = int(round(sc.max_duration_s / dt))
     n_areas = len(sc.world.areas)
-    # the six generators of the trial (channels 0-3, world sensors, operator); a channel that
-    # draws nothing (no jitter, loss or duplication) gets a shared stand-in instead of its own
-    seeds = np.random.SeedSequence(sc.seed).spawn(6)
-    rngs = [np.random.default_rng(seeds[i]) if C.channel_draws(p) else _NO_DRAWS
-            for i, p in enumerate(pr["channels"])]
-    rngs += [np.random.default_rng(seeds[4]), np.random.default_rng(seeds[5])]
+    # the six random streams of the trial (channels 0-3, world sensors, operator)
+    streams = trial_streams(sc.seed)
 
     # OP
     k_init = np.asarray(sc.op.k_init_n_per_m, dtype=np.float64)
@@ -411,7 +407,7 @@ def run_trial(sc: Scenario, record: bool = True) -> TrialResult:
                   top_st, pr["top"], cells, rls, fitbuf, geom, top_in, top_out,
                   w_st, pr["world"], env_k, cam_q, ranges, frame,
                   o_st, pr["operator"], targets, categories, results, perc_buf,
-                  *cargs, *rngs, summ, rec)
+                  *cargs, *streams, summ, rec)
     rec = rec[:n_run]
     packets = packet_counts(chans)
     true_k = true_stiffness(sc, targets)  # ground truth for identification errors

@@ -27,6 +27,7 @@ from mdteleop.core.geometry import plane_basis, plane_coords_in, ray_plane
 from mdteleop.core.model import cell_index
 from mdteleop.core.records import make_record
 from mdteleop.core.ring import ring_next, ring_wrap
+from mdteleop.sim.rng import draw_normal
 
 CONTACT_KELVIN_VOIGT = 0
 CONTACT_HUNT_CROSSLEY = 1
@@ -161,9 +162,9 @@ def force_sensor_of(s, q, rng, fx: float, fy: float, fz: float) -> tuple[float, 
     reading."""
     a = q.fs_alpha
     nz_ = q.fs_noise_n
-    rx = fx + q.fs_bias_x_n + (nz_ * rng.normal() if nz_ > 0.0 else 0.0)
-    ry = fy + q.fs_bias_y_n + (nz_ * rng.normal() if nz_ > 0.0 else 0.0)
-    rz = fz + q.fs_bias_z_n + (nz_ * rng.normal() if nz_ > 0.0 else 0.0)
+    rx = fx + q.fs_bias_x_n + (nz_ * draw_normal(rng) if nz_ > 0.0 else 0.0)
+    ry = fy + q.fs_bias_y_n + (nz_ * draw_normal(rng) if nz_ > 0.0 else 0.0)
+    rz = fz + q.fs_bias_z_n + (nz_ * draw_normal(rng) if nz_ > 0.0 else 0.0)
     s.fs_x += a * (rx - s.fs_x)
     s.fs_y += a * (ry - s.fs_y)
     s.fs_z += a * (rz - s.fs_z)
@@ -193,7 +194,7 @@ def distance_reading(q, rng, r: float) -> float:
     ray hits nothing): ``r`` plus Gaussian noise of std ``ds_noise_m + ds_noise_rel * r``,
     NaN outside [ds_min_m, ds_max_m] (a miss). The noise is drawn for every ray, hit or
     not, so the generator's sequence does not depend on what the rays see."""
-    noise = (q.ds_noise_m + q.ds_noise_rel * r) * rng.normal()
+    noise = (q.ds_noise_m + q.ds_noise_rel * r) * draw_normal(rng)
     if r < q.ds_min_m or r > q.ds_max_m:
         return math.nan
     return r + noise

@@ -21,6 +21,17 @@ ARTIFACTS = Path(os.environ.get("MDTELEOP_ARTIFACTS", "test-artifacts"))
 VIEWPORT = {"width": 1280, "height": 800}
 
 
+def _stop(proc: subprocess.Popen) -> None:
+    """End the study process if the test left it running: SIGTERM, then SIGKILL after 20 s."""
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(20)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
 def _url(out: Path, proc, timeout_s=120.0) -> str:
     end = time.monotonic() + timeout_s
     while time.monotonic() < end:
@@ -191,13 +202,7 @@ def test_a_scripted_participant_completes_a_shortened_study(browser, tmp_path, e
         assert proc.wait(120) == 0, log.read_text()
         ctx.close()
     finally:
-        if proc.poll() is None:
-            proc.terminate()
-            try:
-                proc.wait(20)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+        _stop(proc)
     beh = out / "sub-P1" / "beh"
     rows = _validate(beh, experiment)
     main = [r for r in rows if r["phase"] == "main" and r["status"] == "completed"]
@@ -297,13 +302,7 @@ def test_the_tab_closed_mid_round_aborts_the_round_zeroes_the_force_and_reopenin
         assert proc.wait(120) == 0, log.read_text()
         pg.context.close()
     finally:
-        if proc.poll() is None:
-            proc.terminate()
-            try:
-                proc.wait(20)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+        _stop(proc)
     beh = out / "sub-P1" / "beh"
     rows = _validate(beh, "a")
     assert [(r["index"], r["attempt"], r["status"]) for r in rows] == [("0", "1", "aborted"), ("0", "2", "completed"),

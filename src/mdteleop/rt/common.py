@@ -284,7 +284,6 @@ def warm_up_stations(sc, *, op: bool, top: bool, sensor_geometry=None) -> float:
     import numpy as np
 
     from mdteleop.core import messages as M
-    from mdteleop.rt import simcall
     from mdteleop.sim import runner as R
     from mdteleop.sim.sides import OperatorSide, RemoteWorld
     from mdteleop.stations.op import OpStation
@@ -298,20 +297,15 @@ def warm_up_stations(sc, *, op: bool, top: bool, sensor_geometry=None) -> float:
     if op:
         st = OpStation(pr["op"].copy(), np.asarray(sc.op.k_init_n_per_m, dtype=np.float64))
         side = OperatorSide(sc, np.random.default_rng(0))
-        h = simcall.handle(side.rng)
         for k in range(2):
             x, v = side.reading()
             f, _ = st.step(k * sc.dt_s, x, v, rows[:1])
             side.step(k * sc.dt_s, f, False, x)
-            simcall.operator_tick(side.o_st, side.o_p, side.targets, side.categories, side.results, side.perc_buf, h,
-                                  side.w_st, side.w_p, 0.0, 0.0, 0.0, False, x[0], x[1], x[2], k * sc.dt_s)
     if top:
         world = RemoteWorld(sc, np.random.default_rng(0))
         geom = world.geom if sensor_geometry is None else sensor_geometry
         st = TopStation(pr["top"].copy(), geom)
-        h = simcall.handle(world.rng)
         for k in range(2):
-            simcall.sense(world.w_st, world.w_p, world.geom, h, k, world.ranges, world.cam_q, world.frame)
             xs, vs, fm, ranges, frame = world.sense(k)
             f, _ = st.step(k * sc.dt_s, xs, vs, fm, rows[1:], ranges=ranges if sensor_geometry is None else None, frame=frame)
             world.actuate(f)

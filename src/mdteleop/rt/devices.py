@@ -41,7 +41,6 @@ import numpy as np
 
 from mdteleop.config import Scenario
 from mdteleop.core.filters import lowpass_alpha
-from mdteleop.rt import simcall
 from mdteleop.sim import runner as R
 from mdteleop.sim.sides import OperatorSide
 
@@ -129,7 +128,6 @@ class SimulatedDevice(HapticDevice):
 
     def __init__(self, sc: Scenario, rng: np.random.Generator | None = None) -> None:
         self.side = OperatorSide(sc, rng)
-        self._rng = simcall.handle(self.side.rng)  # the side's Generator, converted once (not at every tick)
         self.max_force_n = float(sc.world.device_f_max_n)
         self.t0_s: float | None = None
 
@@ -142,11 +140,7 @@ class SimulatedDevice(HapticDevice):
     def output(self, t_s: float, force_n: Vec3, display: Display) -> None:
         if self.t0_s is None:
             return
-        # OperatorSide.step's call, with the Generator handle (rt.simcall: ~8 us less per tick)
-        sd, vx = self.side, display.video_x_m
-        simcall.operator_tick(sd.o_st, sd.o_p, sd.targets, sd.categories, sd.results, sd.perc_buf, self._rng, sd.w_st, sd.w_p,
-                              float(force_n[0]), float(force_n[1]), float(force_n[2]), bool(display.video_contact),
-                              float(vx[0]), float(vx[1]), float(vx[2]), float(t_s))
+        self.side.step(t_s, force_n, display.video_contact, display.video_x_m)
 
     @property
     def done(self) -> bool:

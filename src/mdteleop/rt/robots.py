@@ -24,7 +24,6 @@ import numpy as np
 
 from mdteleop.config import Scenario
 from mdteleop.core import messages as M
-from mdteleop.rt import simcall
 from mdteleop.rt.devices import load_class
 from mdteleop.sim.sides import RemoteWorld
 
@@ -117,7 +116,6 @@ class SimulatedRobot(RobotBackend):
     def __init__(self, sc: Scenario, rng: np.random.Generator | None = None) -> None:
         self.sc = sc
         self.world = RemoteWorld(sc, rng)
-        self._rng = simcall.handle(self.world.rng)  # the world's Generator, converted once (not at every tick)
         self._tick0 = 0
 
     @property
@@ -125,10 +123,7 @@ class SimulatedRobot(RobotBackend):
         return self.world.geom
 
     def sense(self, tick: int) -> Sensing:
-        # RemoteWorld.sense's call, with the Generator handle (rt.simcall: ~8 us less per tick)
-        w = self.world
-        r = simcall.sense(w.w_st, w.w_p, w.geom, self._rng, int(tick - self._tick0), w.ranges, w.cam_q, w.frame)
-        xs, vs, f, ranges, frame = (r[0], r[1], r[2]), (r[3], r[4], r[5]), (r[6], r[7], r[8]), w.ranges, (w.frame if r[9] else None)
+        xs, vs, f, ranges, frame = self.world.sense(tick - self._tick0)
         if frame is not None:  # captured (tick - tick0) * dt - t_capture ago (the camera's latency)
             frame[M.V_T_WALL] = time.time() - ((tick - self._tick0) * self.sc.dt_s - frame[M.V_T_CAPTURE])
         return Sensing(xs, vs, (float(f[0]), float(f[1]), float(f[2])), ranges, frame)
@@ -147,7 +142,6 @@ class SimulatedRobot(RobotBackend):
         if sc is not None:
             self.sc = sc
         self.world = RemoteWorld(self.sc)
-        self._rng = simcall.handle(self.world.rng)
         self._tick0 = int(tick)
 
     @property

@@ -15,13 +15,40 @@ loop equal to them, tick for tick.
 from __future__ import annotations
 
 import numpy as np
-from numba import njit
+from numba import njit, types
+from numba.experimental import structref
 
 from mdteleop.config import Scenario
 from mdteleop.core import messages as M
 from mdteleop.sim import operator as O
 from mdteleop.sim import runner as R
 from mdteleop.sim import world as W
+
+
+@structref.register
+class GeneratorHandleType(types.StructRef):
+    def preprocess_fields(self, fields):
+        return tuple((n, types.unliteral(t)) for n, t in fields)
+
+
+class GeneratorHandle(structref.StructRefProxy):
+    """A ``np.random.Generator`` as compiled code holds it (field ``rng``): numba converts a
+    Generator argument at every call (it reads the bit generator's ctypes function pointers,
+    ~8-9 µs, more than the rest of a side's tick), a handle in ~0.5 µs. Draws through the
+    handle advance the Generator itself (the same object): the streams are unchanged."""
+
+    def __new__(cls, rng):
+        return structref.StructRefProxy.__new__(cls, rng)
+
+
+structref.define_proxy(GeneratorHandle, GeneratorHandleType, ["rng"])
+
+
+def generator_handle(rng: np.random.Generator) -> GeneratorHandle:
+    """The handle of ``rng`` (the same stream: draws through either advance both)."""
+    if not isinstance(rng, np.random.Generator):
+        raise TypeError(f"rng must be a numpy Generator, got {type(rng).__name__}")
+    return GeneratorHandle(rng)
 
 
 class OperatorSide:
@@ -40,6 +67,7 @@ class OperatorSide:
         self.results = np.full((self.targets.shape[0], O.TR_COLS), np.nan)
         self.perc_buf = np.zeros(max(2, int(sc.operator.perception_delay_s / sc.dt_s) + 2))
         self.rng = rng if rng is not None else np.random.default_rng(np.random.SeedSequence(sc.seed).spawn(6)[5])
+        self._h = generator_handle(self.rng)  # converted once, not at every tick
 
     def reading(self) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
         """Device position [m] and velocity [m/s] as the OP reads them."""
@@ -48,7 +76,7 @@ class OperatorSide:
 
     def step(self, t_s: float, force_n, video_contact: bool, video_x) -> None:
         """The operator reacts to the rendered force and the display; the device moves one tick."""
-        _operator_tick(self.o_st, self.o_p, self.targets, self.categories, self.results, self.perc_buf, self.rng,
+        _operator_tick(self.o_st, self.o_p, self.targets, self.categories, self.results, self.perc_buf, self._h,
                        self.w_st, self.w_p, float(force_n[0]), float(force_n[1]), float(force_n[2]),
                        bool(video_contact), float(video_x[0]), float(video_x[1]), float(video_x[2]), float(t_s))
 
@@ -71,6 +99,7 @@ def init_remote_state(side, sc: Scenario, rng: np.random.Generator | None) -> No
     side.ranges = np.full(side.geom.shape[0], np.nan)
     side.frame = np.zeros(M.MSG_LEN)
     side.rng = rng if rng is not None else np.random.default_rng(np.random.SeedSequence(sc.seed).spawn(6)[4])
+    side._h = generator_handle(side.rng)  # converted once, not at every tick
 
 
 class RemoteWorld:
@@ -82,7 +111,7 @@ class RemoteWorld:
 
     def sense(self, tick: int):
         """Sensor readings at ``tick``: (x_s, v_s, F_meas, ranges, frame or None)."""
-        r = _sense(self.w_st, self.w_p, self.geom, self.rng, int(tick), self.ranges, self.cam_q, self.frame)
+        r = _sense(self.w_st, self.w_p, self.geom, self._h, int(tick), self.ranges, self.cam_q, self.frame)
         return (r[0], r[1], r[2]), (r[3], r[4], r[5]), (r[6], r[7], r[8]), self.ranges, (self.frame if r[9] else None)
 
     def actuate(self, force_n) -> None:
@@ -90,8 +119,8 @@ class RemoteWorld:
         _actuate(self.w_st, self.w_p, self.env_k, float(force_n[0]), float(force_n[1]), float(force_n[2]))
 
 
-# One compiled call per side and tick from Python: numba unboxes a random Generator and a
-# structured record at every call (~5-10 µs each), so the runtime's per-tick cost is the
+# One compiled call per side and tick from Python: numba unboxes a structured record at every
+# call (~5-10 µs each; a Generator too, hence the handle), so the runtime's per-tick cost is the
 # number of crossings. The bodies are the compiled loop's own functions.
 
 @njit(cache=True, error_model="numpy")
@@ -101,15 +130,15 @@ def _device_reading(w_st):
 
 
 @njit(cache=True, error_model="numpy")
-def _operator_tick(o_st, o_p, targets, categories, results, perc_buf, rng, w_st, w_p, fx, fy, fz, vc, vx, vy, vz, t_s):
-    O.operator_device_tick(o_st, o_p, targets, categories, results, perc_buf, rng, w_st[0], w_p[0],
+def _operator_tick(o_st, o_p, targets, categories, results, perc_buf, h, w_st, w_p, fx, fy, fz, vc, vx, vy, vz, t_s):
+    O.operator_device_tick(o_st, o_p, targets, categories, results, perc_buf, h.rng, w_st[0], w_p[0],
                            fx, fy, fz, vc, vx, vy, vz, t_s)
 
 
 @njit(cache=True, error_model="numpy")
-def _sense(w_st, w_p, geom, rng, tick, ranges, cam_q, frame):
+def _sense(w_st, w_p, geom, h, tick, ranges, cam_q, frame):
     s = w_st[0]
-    fx, fy, fz, ready = W.sense_all(s, w_p[0], geom, rng, tick, ranges, cam_q, frame)
+    fx, fy, fz, ready = W.sense_all(s, w_p[0], geom, h.rng, tick, ranges, cam_q, frame)
     return s.xs_x, s.xs_y, s.xs_z, s.vs_x, s.vs_y, s.vs_z, fx, fy, fz, ready
 
 

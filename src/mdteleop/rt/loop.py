@@ -152,7 +152,7 @@ class RtLoop:
         if not (np.isfinite(rate_hz) and 1.0 <= rate_hz <= 20000.0):
             raise ValueError(f"rate_hz={rate_hz} not in 1..20000 Hz")
         if spin_s is None:
-            spin_s = min(200e-6, 0.2 / rate_hz) if np.isfinite(rate_hz) and rate_hz > 0 else 200e-6
+            spin_s = min(200e-6, 0.2 / rate_hz)  # rate_hz was checked above
         if not 0.0 <= spin_s <= 0.1:
             raise ValueError(f"spin_s={spin_s} not in 0..0.1 s")
         if not 0.0 <= late_tolerance < 1.0:
@@ -272,7 +272,7 @@ class RtLoop:
                             self._burst_max = self._burst
                     else:
                         self._burst = 0
-                    j = abs((start - prev_start) - (deadline - prev_deadline))
+                    j = abs(interval - (deadline - prev_deadline))
                     jit_a[self._njit % n] = j
                     self._njit += 1
                     if j > self._max_jit:

@@ -62,7 +62,6 @@ def _positive(value: str | None, dim: str, flag: str, *, allow_zero: bool = Fals
 MAX_DELAY_BOUND_S = 10.0  # --max-delay: the scenario's delay bound; the master history is rate x this
 CONNECT_TIMEOUT_BOUND_S = 3600.0
 ARM_WINDOW_BOUND_S = 10.0
-RUNTIME_RATES_HZ = (1000.0, 4000.0)  # the rates the real-time loop is built and measured for
 LOG_QUEUE_BOUND_MIB = (1, 1024)  # --log-queue: the log writer's queue [MiB] (mcaplog.LOG_QUEUE_MIN/MAX_BYTES)
 LOG_QUEUE_HELP = ("bound of the log's queue to its writer process in MiB (default 16, 1..1024); what does not fit is "
                   "dropped and counted, the control loop never waits for the log")
@@ -86,6 +85,7 @@ def _scenario(config: Path | None, flags: dict[str, Any], *, given: bool = False
     """The scenario of a station's flags and ``--config``; ``virtual_ok``: the virtual scene may be
     proposed (the OP's: a TOP with a simulated world accepts it; the TOP itself never pins it)."""
     from mdteleop.cli.main import UsageError, scenario_and_given
+    from mdteleop.rt.loop import is_runtime_rate
 
     try:
         sc, data = scenario_and_given(config, **flags)
@@ -94,7 +94,7 @@ def _scenario(config: Path | None, flags: dict[str, Any], *, given: bool = False
     if sc.world.scene != "measured" and not virtual_ok:
         raise _Bad(f"world.scene {sc.world.scene!r}: the TOP does not pin a scene that reports its stiffness (the "
                    "paper's Experiment A); an OP session proposes it, and a TOP with a simulated world accepts it")
-    if not any(abs(sc.rate_hz - r) < 1e-9 for r in RUNTIME_RATES_HZ):
+    if not is_runtime_rate(sc.rate_hz):
         src = f"--rate {flags['rate']}" if flags.get("rate") is not None else "rate_hz"
         raise _Bad(f"{src}: {sc.rate_hz:g} Hz is not a rate of the real-time runtime (use 1000 or 4000 Hz; "
                    "'simulate' takes others)")

@@ -43,6 +43,12 @@ import numpy as np
 
 RATE_1KHZ = 1000.0
 RATE_4KHZ = 4000.0
+RUNTIME_RATES_HZ = (RATE_1KHZ, RATE_4KHZ)  # the rates the real-time runtime is built and measured for [Hz]
+
+
+def is_runtime_rate(rate_hz: float) -> bool:
+    """Whether ``rate_hz`` [Hz] is one of :data:`RUNTIME_RATES_HZ` (the stations' ``--rate``)."""
+    return any(abs(rate_hz - r) < 1e-9 for r in RUNTIME_RATES_HZ)
 
 _rt_warned = False
 

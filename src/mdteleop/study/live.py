@@ -111,14 +111,14 @@ def check_live(device: str, connect: str | None, console: str | None, key: Path 
             raise LiveError(f"--key: {e}") from None
     rate_hz = 1000.0
     if rate is not None:
-        from mdteleop.cli.main import UsageError, scenario_from_flags
-        from mdteleop.cli.net_cmds import RUNTIME_RATES_HZ
+        from mdteleop.rt.loop import is_runtime_rate
+        from mdteleop.units import parse_quantity
 
         try:
-            rate_hz = float(scenario_from_flags(None, rate=rate).rate_hz)
-        except (UsageError, ValueError) as e:
-            raise LiveError(f"--rate {rate!r}: {e}") from None
-        if not any(abs(rate_hz - r) < 1e-9 for r in RUNTIME_RATES_HZ):
+            rate_hz = parse_quantity(rate, "frequency", "--rate")
+        except ValueError as e:
+            raise LiveError(str(e)) from None
+        if not is_runtime_rate(rate_hz):
             raise LiveError(f"--rate {rate!r}: {rate_hz:g} Hz is not a rate of the real-time runtime (1000 or 4000 Hz)")
     try:
         host, port = parse_console_address(console)

@@ -35,7 +35,6 @@ from __future__ import annotations
 
 import asyncio
 import json
-import math
 import re
 import shutil
 import signal
@@ -141,28 +140,15 @@ def round_scenario(entry: dict, rate_hz: float = 1000.0) -> Scenario:
     return sc.model_copy(update={"max_duration_s": ROUND_MAX_S[exp], "rate_hz": float(rate_hz)})
 
 
-def _toml_value(v: Any) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, float) and not math.isfinite(v):
-        return "nan" if math.isnan(v) else ("inf" if v > 0 else "-inf")
-    if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    return json.dumps(v)  # str, int, float: JSON's forms are TOML's (repr of a float: exact)
-
-
 def scenario_toml(sc: Scenario) -> str:
     """``sc`` as a scenario TOML file (``--config``; ``Scenario.from_toml`` reads it back equal).
     Fields that are None (their default) are left out: TOML has no null."""
-    def table(d: dict, prefix: str) -> list[str]:
-        lines = [f"{k} = {_toml_value(v)}" for k, v in d.items() if v is not None and not isinstance(v, dict)]
-        out = ([f"[{prefix}]"] if prefix and lines else []) + lines
-        for k, v in d.items():
-            if isinstance(v, dict):
-                out += table(v, f"{prefix}.{k}" if prefix else k)
-        return out
+    import tomli_w
 
-    return "\n".join(table(sc.model_dump(mode="json"), "")) + "\n"
+    def drop_none(d: dict) -> dict:
+        return {k: drop_none(v) if isinstance(v, dict) else v for k, v in d.items() if v is not None}
+
+    return tomli_w.dumps(drop_none(sc.model_dump(mode="json")))
 
 
 def _label(entry: dict) -> str:

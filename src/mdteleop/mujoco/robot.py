@@ -9,8 +9,9 @@ object stiffness, noise, slave and sensor parameters, so a networked run is the 
 ``simulate --world mujoco`` runs for that scenario. A session whose scene is the one built
 (``scene.scene_key``: the same geometry, start and rate; the stiffness only colours the
 areas) reuses the compiled scene; another geometry rebuilds it at the session's start,
-while the robot is in safe stop (tens of milliseconds: the loop counts missed ticks), and the
-camera, which renders the scene it built at start, keeps the TOP's own geometry. ``safe_stop`` engages the brakes (gravity compensation
+while the robot is in safe stop (tens of milliseconds: the loop counts missed ticks); the
+camera's worker rebuilds its own copy of the scene from the session's scenario, which every
+snapshot carries (``mujoco.camera``). ``safe_stop`` engages the brakes (gravity compensation
 and joint damping, whatever is commanded) until the next trial.
 
 Options: a camera (``mujoco.camera.MujocoCamera``) renders the world's captured frames;

@@ -280,6 +280,11 @@ def _send(sock: socket.socket, data: bytes) -> bool:
         return False
 
 
+# The largest snapshot a triggered back-end takes [bytes]: a MuJoCo snapshot carries the session's
+# scenario as JSON (~2 kB; a handshake's scenario fits one datagram, < 64 kB).
+TRIGGER_MAX = 1 << 17
+
+
 def _worker(fd: int) -> int:
     from mdteleop.rt.devices import BackendUnavailable
 
@@ -304,12 +309,12 @@ def _worker(fd: int) -> int:
     try:
         while True:
             if cam.triggered:
-                msgs = [sock.recv(4096)]
+                msgs = [sock.recv(TRIGGER_MAX)]
                 if not msgs[0]:
                     return 0
                 while True:  # take every snapshot that waits: the newest wins
                     try:
-                        m = sock.recv(4096, socket.MSG_DONTWAIT)
+                        m = sock.recv(TRIGGER_MAX, socket.MSG_DONTWAIT)
                     except BlockingIOError:
                         break
                     if not m:

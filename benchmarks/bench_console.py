@@ -38,6 +38,7 @@ import subprocess
 import sys
 import tempfile
 import time
+import urllib.request
 from pathlib import Path
 
 import numpy as np
@@ -45,6 +46,7 @@ import numpy as np
 CLI = [sys.executable, "-m", "mdteleop.cli.main"]
 SCENARIO = ["--task", "liver", "--stiffness", "1N/cm,5N/cm,25N/cm", "--k-init", "5N/cm"]
 TICK_S = os.sysconf("SC_CLK_TCK")
+PROC_SCAN_S = 2.0  # [s] between two scans of every process's CPU time while the browser draws
 
 
 def _wait(path: Path, pattern: str, proc, timeout_s=120.0) -> re.Match:
@@ -110,10 +112,15 @@ def _console_pid(op_pid: int) -> int | None:
     return None
 
 
-def run_op(tmp: Path, key: str, port: int, cond: str, i: int, browser) -> dict:
+def _rt_flag(station: str, realtime: set[str]) -> list[str]:
+    return [] if station in realtime else ["--no-realtime"]
+
+
+def run_op(tmp: Path, key: str, port: int, cond: str, i: int, browser, realtime: set[str]) -> dict:
     js = tmp / f"{cond}-{i}.json"
     err = tmp / f"{cond}-{i}.err"
-    args = ["op", "--connect", f"127.0.0.1:{port}", "--key", key, "--json", str(js), "--quiet", *SCENARIO]
+    args = ["op", "--connect", f"127.0.0.1:{port}", "--key", key, "--json", str(js), "--quiet", *SCENARIO,
+            *_rt_flag("op", realtime)]
     if cond != "none":
         args.append("--console")
     op = subprocess.Popen(CLI + args, stderr=open(err, "w"), stdin=subprocess.DEVNULL)
@@ -122,21 +129,31 @@ def run_op(tmp: Path, key: str, port: int, cond: str, i: int, browser) -> dict:
     cpu0 = t0 = cpid = None
     if cond != "none":
         url = _wait(err, r"console: (http\S+)", op).group(1)
+        end = time.monotonic() + 30.0
+        while cpid is None and op.poll() is None and time.monotonic() < end:
+            cpid = _console_pid(op.pid)
+            time.sleep(0.02)
         if browser is not None:
             page = browser.new_page(viewport={"width": 1280, "height": 800}, bypass_csp=True)
             page.goto(url)
+        else:  # the console answers: its start-up (imports, binding) is over
+            urllib.request.urlopen(url, timeout=30).read()
+        if cpid is not None:
+            # CPU share from here on (serving), start-up CPU apart: the start-up is a one-off cost of
+            # each OP start, and counted in the share of a 7 s trial it looked like a busy poll
+            cpu0, t0 = _cpu_s(cpid), time.monotonic()
+            out["console_start_cpu_s"] = cpu0
     procs0 = (_cpu_all(), time.monotonic()) if page is not None else None
     last = None
+    t_scan = time.monotonic()
     while op.poll() is None:
-        if cond != "none":
-            if cpid is None:
-                cpid = _console_pid(op.pid)
-                if cpid is not None:
-                    cpu0, t0 = _cpu_s(cpid), time.monotonic()
-            elif _cpu_s(cpid) is not None:
-                last = (_cpu_s(cpid), time.monotonic())
-        if page is not None:
-            out["procs"] = _cpu_diff(procs0[0], _cpu_all(), time.monotonic() - procs0[1])
+        if cpid is not None and _cpu_s(cpid) is not None:
+            last = (_cpu_s(cpid), time.monotonic())
+        if page is not None and (time.monotonic() - t_scan >= PROC_SCAN_S or "procs" not in out):
+            # a scan of every process costs about 6 ms of CPU: every 2 s, not at each poll, so that
+            # the benchmark's own sampling stays out of the two cores it measures (0.3 % of a core)
+            t_scan = time.monotonic()
+            out["procs"] = _cpu_diff(procs0[0], _cpu_all(), t_scan - procs0[1])
         time.sleep(0.5)
     if page is not None:
         # read once, after the trial: the page keeps its last 600 frames (20 s at 30 fps, the trial
@@ -154,7 +171,14 @@ def run_op(tmp: Path, key: str, port: int, cond: str, i: int, browser) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=3)
+    ap.add_argument("--realtime", default="op,top,relay",
+                    help="stations that ask for SCHED_FIFO (comma list of op, top, relay; 'none')")
     a = ap.parse_args()
+    realtime = set() if a.realtime == "none" else set(a.realtime.split(","))
+    if not realtime <= {"op", "top", "relay"} or a.runs < 1:
+        print(f"bench_console: --realtime {a.realtime!r} must name op, top, relay (or none); --runs >= 1", file=sys.stderr)
+        sys.exit(2)
+    print(f"SCHED_FIFO for: {', '.join(sorted(realtime)) or 'none'}", flush=True)
     from playwright.sync_api import sync_playwright
 
     from mdteleop.console.browser import launch
@@ -162,9 +186,11 @@ def main() -> None:
 
     tmp = Path(tempfile.mkdtemp(prefix="bench-console-"))
     key = str(keygen(tmp / "k.key"))
-    top = subprocess.Popen(CLI + ["top", "--listen", "127.0.0.1:0", "--key", key, *SCENARIO], stderr=open(tmp / "top.err", "w"))
+    top = subprocess.Popen(CLI + ["top", "--listen", "127.0.0.1:0", "--key", key, *SCENARIO,
+                                 *_rt_flag("top", realtime)], stderr=open(tmp / "top.err", "w"))
     tport = _wait(tmp / "top.err", r"listening on 127\.0\.0\.1:(\d+)", top).group(1)
-    relay = subprocess.Popen(CLI + ["relay", "--listen", "127.0.0.1:0", "--to", f"127.0.0.1:{tport}", "--delay", "200ms"],
+    relay = subprocess.Popen(CLI + ["relay", "--listen", "127.0.0.1:0", "--to", f"127.0.0.1:{tport}", "--delay", "200ms",
+                                   *_rt_flag("relay", realtime)],
                              stderr=open(tmp / "relay.err", "w"))
     rport = int(_wait(tmp / "relay.err", r"relay 127\.0\.0\.1:(\d+) <->", relay).group(1))
     results = []
@@ -173,23 +199,25 @@ def main() -> None:
             b = launch(p)
             for i in range(a.runs):
                 for cond in ("none", "console", "browser"):
-                    r = run_op(tmp, key, rport, cond, i, b if cond == "browser" else None)
+                    r = run_op(tmp, key, rport, cond, i, b if cond == "browser" else None, realtime)
                     results.append(r)
                     print(f"{cond:8s} run {i}: jitter p99 {r['jitter_p99_us']:.1f} us, missed {r['missed']}, cost p50 "
                           f"{r['cost_p50_us']:.1f} p99 {r['cost_p99_us']:.1f} us, gap {r['gap_max_ms']:.1f} ms"
-                          + (f", console CPU {100 * r['console_cpu']:.1f} %" if "console_cpu" in r else ""), flush=True)
+                          + (f", console CPU {100 * r['console_cpu']:.1f} % (start-up {r['console_start_cpu_s']:.2f} s)"
+                             if "console_cpu" in r else ""), flush=True)
             b.close()
     finally:
         for pr in (relay, top):
             pr.terminate()
             pr.wait()
-    print("\ncondition  jitter p99 [us]  missed  cost p50/p99 [us]  gap max [ms]  console CPU")
+    print("\ncondition  jitter p99 [us]  missed  cost p50/p99 [us]  gap max [ms]  console CPU (serving; start-up)")
     for cond in ("none", "console", "browser"):
         rs = [r for r in results if r["cond"] == cond]
         med = {k: statistics.median(r[k] for r in rs) for k in ("jitter_p99_us", "missed", "cost_p50_us", "cost_p99_us", "gap_max_ms")}
         cpu = [r["console_cpu"] for r in rs if "console_cpu" in r]
+        st = [r["console_start_cpu_s"] for r in rs if "console_start_cpu_s" in r]
         print(f"{cond:9s}  {med['jitter_p99_us']:15.1f}  {med['missed']:6.0f}  {med['cost_p50_us']:7.1f}/{med['cost_p99_us']:<9.1f}"
-              f"  {med['gap_max_ms']:12.1f}  {'%.1f %%' % (100 * statistics.median(cpu)) if cpu else '-'}")
+              f"  {med['gap_max_ms']:12.1f}  {'%.1f %%; %.2f s' % (100 * statistics.median(cpu), statistics.median(st)) if cpu else '-'}")
     lat = []
     for r in results:
         ps = [q for q in r.get("paints", []) if q.get("t_op_recv")]
@@ -201,6 +229,7 @@ def main() -> None:
         print(f"\nconsole added display latency (OP receive -> frame at the compositor), {len(lat)} frames: "
               f"p50 {np.median(lat):.1f} ms, p95 {np.percentile(lat, 95):.1f} ms (target <= 26.7 ms)")
         stages(results)
+    emulated_delay(results)
     for r in results:
         if "procs" in r:
             print(f"\nCPU share while the browser draws (run of {r['cond']}; 100 % = one of {os.cpu_count()} cores): "
@@ -212,6 +241,20 @@ def main() -> None:
 STAGES = (("OP receive -> console process", "t_op_recv", "t_feed"), ("console process -> WebSocket send", "t_feed", "t_send"),
           ("WebSocket send -> page receive", "t_send", "t_page_recv"), ("page receive -> next frame", "t_page_recv", "t_paint"),
           ("frame -> draw calls issued", "t_paint", "t_drawn"), ("draw calls -> compositor", "t_drawn", "t_presented"))
+
+
+BACKWARD_DELAY_MS = 100.0  # the relay's TOP -> OP delay (half of --delay 200ms)
+
+
+def emulated_delay(results: list[dict]) -> None:
+    """How well the relay keeps its delay while the browser draws: TOP capture -> OP receive of
+    each drawn video frame minus the relay's backward delay (the TOP's tick, the relay's release
+    and the OP's next tick; a relay or TOP starved of CPU shows here)."""
+    d = [q["t_op_recv"] - q["t_capture"] - BACKWARD_DELAY_MS for r in results for q in r.get("paints", [])
+         if q.get("t_op_recv") and q.get("t_capture")]
+    if d:
+        print(f"emulated delay error (TOP capture -> OP receive - {BACKWARD_DELAY_MS:g} ms), {len(d)} frames: "
+              f"p50 {np.median(d):.2f} ms, p95 {np.percentile(d, 95):.2f} ms, max {np.max(d):.2f} ms")
 
 
 def stages(results: list[dict]) -> None:

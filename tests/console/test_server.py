@@ -237,3 +237,31 @@ def test_extension_routes_messages_and_numbered_events():
         finally:
             await srv.stop()
     run(go())
+
+
+def test_console_process_imports_no_numeric_stack():
+    """The console process starts beside the OP's loop on the same cores: it must not load the
+    OP's numpy/numba stack (0.4 s of CPU at each start), only the feed's wire format."""
+    import subprocess
+    import sys
+
+    code = ("import sys, mdteleop.console.server as s; from mdteleop.console import feed; "
+            "feed.decode_state; print(sorted(m for m in ('numpy', 'numba', 'mdteleop.stations.op', 'mdteleop.rt.common') "
+            "if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True).stdout
+    assert out.strip() == "[]"
+
+
+def test_console_reporter_forwards_events():
+    from mdteleop.rt.common import Reporter
+
+    a, b = F.socket_pair()
+    try:
+        rep = F.ConsoleReporter("op", None, F.OpConsoleFeed(a), quiet=True)
+        assert isinstance(rep, Reporter)
+        rep.event("warning", "a test event", t_s=1.5)
+        msg = b.recv(4096)
+        assert msg[:1] == F.T_EVENT and json.loads(msg[1:])["text"] == "a test event"
+    finally:
+        a.close()
+        b.close()

@@ -24,16 +24,13 @@ TOP on another machine, of different hosts; see ``docs/console.md``).
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import socket
 import struct
 import time
 from dataclasses import dataclass, field
-
-from mdteleop.core import messages as M
-from mdteleop.rt.common import Reporter
-from mdteleop.stations import op as OPS
 
 VERSION = 1
 PART_BYTES = 32768  # [bytes] image frame bytes per feed message (SEQPACKET messages must fit the socket buffer)
@@ -91,8 +88,19 @@ POINTER_DRAG, POINTER_KEYS = 1, 2
 ARM = struct.Struct("<cxxxI")  # type, request counter (increases per operator action)
 CONTROL = struct.Struct("<cB")  # type, controller present (1) or not (0)
 
-_I = {n: i for i, n in enumerate(OPS.OP_STATE.names)}
-_S_VSEQ = _I["video_seq"]
+
+
+@functools.cache
+def _op_layout():
+    """(index of each field of the OP station's state tuple, ``core.messages``), for the loop's end.
+
+    Imported on first use, not with this module: the console process reads the feed without
+    the OP's numeric stack (numpy, numba, the MCAP log), which cost it 0.4 s of CPU at every
+    start, taken from the two cores just as the OP's loop starts."""
+    from mdteleop.core import messages as M
+    from mdteleop.stations import op as OPS
+
+    return {n: i for i, n in enumerate(OPS.OP_STATE.names)}, M
 
 
 def socket_pair() -> tuple[socket.socket, socket.socket]:
@@ -190,6 +198,8 @@ class OpConsoleFeed:
         self._video_wall = 0.0
         self._video_recv = 0.0
         self._frame_id = 0
+        self._i, self._M = _op_layout()
+        self._vseq_i = self._i["video_seq"]
 
     # ---- OP -> console
 
@@ -230,6 +240,7 @@ class OpConsoleFeed:
         this tick). ``s`` the OP station state tuple, ``rows`` the rows received this tick."""
         if self.closed:
             return
+        _I = self._i
         fx, fy, fz = f
         fn = math.sqrt(fx * fx + fy * fy + fz * fz)
         pk = self._peaks
@@ -238,12 +249,12 @@ class OpConsoleFeed:
         j = s[_I["jump_n"]]
         if j > pk.jump_n:
             pk.jump_n = j
-        vseq = s[_S_VSEQ]
+        vseq = s[self._vseq_i]
         new_video = vseq != self._video_seq
         if new_video:
             self._video_seq = vseq
             self._video_recv = self.wall()
-            self._video_wall = _video_wall(rows, vseq)
+            self._video_wall = _video_wall(rows, vseq, self._M)
         if frames:
             self._send_frame(frames[-1])
         if not (new_video or k % self.publish_every == 0):
@@ -374,8 +385,9 @@ class OpConsoleFeed:
             pass
 
 
-def _video_wall(rows, vseq: float) -> float:
-    """Capture time (wall) of the VIDEO row with sequence ``vseq`` among ``rows`` (0: not there / unknown)."""
+def _video_wall(rows, vseq: float, M) -> float:
+    """Capture time (wall) of the VIDEO row with sequence ``vseq`` among ``rows`` (0: not there /
+    unknown); ``M`` the ``core.messages`` module."""
     for r in rows[::-1] if len(rows) else ():
         if r[M.F_TYPE] == M.MSG_VIDEO and r[M.F_SEQ] == vseq:
             return float(r[M.V_T_WALL])
@@ -442,14 +454,29 @@ def control_message(on: bool) -> bytes:
     return CONTROL.pack(T_CONTROL, 1 if on else 0)
 
 
-class ConsoleReporter(Reporter):
-    """A station :class:`~mdteleop.rt.common.Reporter` that also forwards every event to the
-    console (non-blocking, like everything on the feed)."""
+@functools.cache
+def _console_reporter():
+    from mdteleop.rt.common import Reporter
 
-    def __init__(self, station: str, log, feed: OpConsoleFeed, *, quiet: bool = False, stream=None) -> None:
-        super().__init__(station, log, stream=stream, quiet=quiet)
-        self.feed = feed
+    class ConsoleReporter(Reporter):
+        """A station :class:`~mdteleop.rt.common.Reporter` that also forwards every event to the
+        console (non-blocking, like everything on the feed)."""
 
-    def event(self, kind: str, text: str, **extra) -> None:
-        super().event(kind, text, **extra)
-        self.feed.event(kind, text, extra.get("t_s"))
+        def __init__(self, station: str, log, feed: OpConsoleFeed, *, quiet: bool = False, stream=None) -> None:
+            super().__init__(station, log, stream=stream, quiet=quiet)
+            self.feed = feed
+
+        def event(self, kind: str, text: str, **extra) -> None:
+            super().event(kind, text, **extra)
+            self.feed.event(kind, text, extra.get("t_s"))
+
+    ConsoleReporter.__module__, ConsoleReporter.__qualname__ = __name__, "ConsoleReporter"
+    return ConsoleReporter
+
+
+def __getattr__(name: str):
+    # ``ConsoleReporter`` is built on first access (it subclasses ``rt.common.Reporter``, whose
+    # imports the console process must not pay for; see :func:`_op_layout`)
+    if name == "ConsoleReporter":
+        return _console_reporter()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -22,7 +22,11 @@ runs: after that frame's style, layout, paint and commit (and, for a WebGL canva
 software compositing, the read-back), so the frame has reached the compositor. The
 compositor's own work and the display's refresh come after it and are not measured.
 Target: jitter p99 and missed ticks with a browser within 20 % of ``console``; latency p95 at
-most one refresh + 10 ms (26.7 ms at 60 Hz).
+most one refresh + 10 ms (26.7 ms at 60 Hz). The stations ask for SCHED_FIFO as ``mdteleop
+console`` runs them (``--realtime`` to choose; ``--realtime op,top,relay`` all three); the
+TOP's and the relay's own figures are printed at the end (their exit lines), and the TOP
+capture -> OP receive time of the drawn frames minus the relay's backward delay shows how well
+the relay kept its delay while the browser drew.
 
     python benchmarks/bench_console.py [--runs 3]
 """
@@ -42,6 +46,8 @@ import urllib.request
 from pathlib import Path
 
 import numpy as np
+
+from mdteleop.console.local import REALTIME_STATIONS
 
 CLI = [sys.executable, "-m", "mdteleop.cli.main"]
 SCENARIO = ["--task", "liver", "--stiffness", "1N/cm,5N/cm,25N/cm", "--k-init", "5N/cm"]
@@ -159,7 +165,8 @@ def run_op(tmp: Path, key: str, port: int, cond: str, i: int, browser, realtime:
         # read once, after the trial: the page keeps its last 600 frames (20 s at 30 fps, the trial
         # is about 7 s), and reading them while it draws would take the page's main thread from
         # the frames being measured
-        out["paints"], out["offset"] = page.evaluate("[mdt.paints.slice(), [mdt.offsetMs, mdt.rttMs]]")
+        out["paints"], out["offset"], out["draw_ms"] = page.evaluate(
+            "[mdt.paints.slice(), [mdt.offsetMs, mdt.rttMs], [mdt.renderMs.slice(), mdt.plotMs ? mdt.plotMs.slice() : []]]")
         page.close()
     if cpid is not None and last is not None and cpu0 is not None:
         out["console_cpu"] = (last[0] - cpu0) / (last[1] - t0)
@@ -171,8 +178,9 @@ def run_op(tmp: Path, key: str, port: int, cond: str, i: int, browser, realtime:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=3)
-    ap.add_argument("--realtime", default="op,top,relay",
-                    help="stations that ask for SCHED_FIFO (comma list of op, top, relay; 'none')")
+    ap.add_argument("--realtime", default=",".join(sorted(REALTIME_STATIONS)),
+                    help="stations that ask for SCHED_FIFO (comma list of op, top, relay; 'none'); default: as "
+                         "'mdteleop console' runs them (console.local.REALTIME_STATIONS)")
     a = ap.parse_args()
     realtime = set() if a.realtime == "none" else set(a.realtime.split(","))
     if not realtime <= {"op", "top", "relay"} or a.runs < 1:
@@ -210,6 +218,11 @@ def main() -> None:
         for pr in (relay, top):
             pr.terminate()
             pr.wait()
+        # the TOP's loop statistics (all conditions and the pauses between them) and the relay's counters
+        for name in ("top.err", "relay.err"):
+            for ln in (tmp / name).read_text(errors="replace").splitlines():
+                if " Hz: " in ln or ln.startswith(("forward ", "backward ")):
+                    print(ln)
     print("\ncondition  jitter p99 [us]  missed  cost p50/p99 [us]  gap max [ms]  console CPU (serving; start-up)")
     for cond in ("none", "console", "browser"):
         rs = [r for r in results if r["cond"] == cond]
@@ -234,6 +247,11 @@ def main() -> None:
         if "procs" in r:
             print(f"\nCPU share while the browser draws (run of {r['cond']}; 100 % = one of {os.cpu_count()} cores): "
                   + ", ".join(f"{k} {100 * v:.0f} %" for k, v in sorted(r["procs"].items(), key=lambda kv: -kv[1])))
+        if r.get("draw_ms"):
+            sc, pl = r["draw_ms"]
+            print("page's draw calls (last 120 of each): "
+                  + ", ".join(f"{name} p50 {np.median(v):.2f} p95 {np.percentile(v, 95):.2f} ms"
+                              for name, v in (("scene", sc), ("force plot", pl)) if v))
         if r.get("offset") and r["offset"][1] is not None:
             print(f"page clock offset estimate {r['offset'][0]:+.2f} ms (bound +-{r['offset'][1] / 2:.2f} ms)")
 

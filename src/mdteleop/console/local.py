@@ -169,19 +169,35 @@ async def spawn_child(workdir: Path, name: str, args: list[str], pattern: str | 
     raise failure(f"{name} did not start within {START_TIMEOUT_S:g} s")
 
 
+# The local children that ask for SCHED_FIFO. The browser that shows the console runs on the same
+# cores, at normal priority: every real-time thread takes the cores from it whenever it wakes. The
+# OP's loop is the one the person's hand is in, and the relay keeps the emulated delay (it waits
+# in select(), no busy-wait); the TOP, the simulated remote side whose loop busy-waits 200 us of
+# every period, runs at normal priority. Measured on two cores (docs/console.md, "Real-time
+# priority in the local demo"): display latency p95 46.6 -> 24.4 ms, the OP loop unchanged, the
+# relay's delay error p95 1.2 ms; the TOP misses 2-3 % of its ticks instead of 0.2-0.4 %.
+REALTIME_STATIONS = frozenset({"op", "relay"})
+
+
+def realtime_flags(station: str) -> list[str]:
+    """``--no-realtime`` for a local child that does not get SCHED_FIFO (:data:`REALTIME_STATIONS`)."""
+    return [] if station in REALTIME_STATIONS else ["--no-realtime"]
+
+
 def local_top_args(key: Path | str, *extra: str) -> list[str]:
     """Arguments of a loopback ``mdteleop top`` that serves many sessions: no scenario flags,
     so every trial's (or study round's) OP proposes its session in the handshake
-    (:mod:`mdteleop.rt.session`) and the TOP keeps only its own limits. Wait for
-    :data:`TOP_READY` (group 1: the port)."""
-    return ["top", "--listen", "127.0.0.1:0", "--key", str(key), *extra]
+    (:mod:`mdteleop.rt.session`) and the TOP keeps only its own limits; real-time priority
+    as :data:`REALTIME_STATIONS` says. Wait for :data:`TOP_READY` (group 1: the port)."""
+    return ["top", "--listen", "127.0.0.1:0", "--key", str(key), *realtime_flags("top"), *extra]
 
 
 def local_relay_args(to: str, round_trip_s: float) -> list[str]:
     """Arguments of a loopback ``mdteleop relay`` to ``to`` (HOST:PORT) with half of the round
     trip ``round_trip_s`` [s] each way. Wait for :data:`RELAY_READY` (group 1: the port)."""
     half = f"{round_trip_s / 2 * 1e3:g}ms"
-    return ["relay", "--listen", "127.0.0.1:0", "--to", to, "--delay-forward", half, "--delay-backward", half]
+    return ["relay", "--listen", "127.0.0.1:0", "--to", to, "--delay-forward", half, "--delay-backward", half,
+            *realtime_flags("relay")]
 
 
 TOP_READY = r"listening on 127\.0\.0\.1:(\d+)"
@@ -332,7 +348,7 @@ class LocalConsole:
         self.server.attach_feed(con_end)
         args = ["op", "--connect", f"127.0.0.1:{self.relay_port}", "--key", str(self.key), "--device", "pointer",
                 "--console-feed-fd", str(op_end.fileno()), *s.scenario_flags(), "--duration", f"{TRIAL_MAX_S:g}s",
-                "--connect-timeout", "60s", "--quiet", *self._common()]
+                "--connect-timeout", "60s", "--quiet", *realtime_flags("op"), *self._common()]
         json_path = self.workdir / f"trial-{a:03d}.json"
         args += ["--json", str(json_path)]
         if self.keep:

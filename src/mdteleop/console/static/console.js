@@ -29,14 +29,14 @@ const mdt = window.mdt = {      // state for people debugging and for the browse
   connected: false, role: "none", cid: null, mode: null, config: null, state: null, lastStateAt: 0,
   paints: [], lat: { console: [], capture: [] }, stats: {}, offsetMs: 0, rttMs: null, events: [],
   local: null, result: null, view: null, imageMode: false, framesDropped: 0, framesPainted: 0, opEnded: false,
-  forceLimit: 4.0, sent: 0, renderMs: [],
+  forceLimit: 4.0, sent: 0, renderMs: [], plotMs: [],
 };
 
 let ws = null, scene = null, plot = null;
 let pendingState = null, drawnVideoSeq = null, imageSeq = 0;
 let forceT = [], forceF = [];
 let lastForceT = -Infinity, plotDirty = false, lastPlotAt = 0, lastStatusAt = 0;
-let audio = null;
+let audio = null, shownImageMode = null;
 // frames drawn whose hand-over to the compositor is still to be stamped (see frame())
 const presentQueue = [], presentChannel = new MessageChannel();
 presentChannel.port1.onmessage = () => { const p = presentQueue.shift(); if (p) p.t_presented = serverNowMs(); };
@@ -219,8 +219,11 @@ function frame() {
   const s = mdt.state;
   // image frames (a camera at the TOP) replace the drawn scene while they come (drawn in onImage)
   if (mdt.imageMode && nowWallMs() - mdt.lastImageAt > 1500) mdt.imageMode = false;
-  $("image").hidden = !mdt.imageMode;
-  $("scene").hidden = mdt.imageMode;
+  if (shownImageMode !== mdt.imageMode) {  // toggled on a change only (an attribute write per frame restyles)
+    shownImageMode = mdt.imageMode;
+    $("image").hidden = !mdt.imageMode;
+    $("scene").hidden = mdt.imageMode;
+  }
   if (s && s.video && s.video.seq !== drawnVideoSeq && scene) {
     drawnVideoSeq = s.video.seq;
     scene.update(s.video);
@@ -244,7 +247,10 @@ function frame() {
     if (ms) { mdt.renderMs.push(ms); if (mdt.renderMs.length > 120) mdt.renderMs.shift(); }
   }
   const tNow = performance.now();
-  if (plotDirty && tNow - lastPlotAt >= PLOT_EVERY_MS) { drawPlot(); plotDirty = false; lastPlotAt = tNow; }
+  if (plotDirty && tNow - lastPlotAt >= PLOT_EVERY_MS) {
+    drawPlot(); plotDirty = false; lastPlotAt = tNow;
+    mdt.plotMs.push(performance.now() - tNow); if (mdt.plotMs.length > 120) mdt.plotMs.shift();
+  }
   adaptResolution(tNow);
   sound(s);
 }

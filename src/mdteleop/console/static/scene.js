@@ -46,6 +46,11 @@ export class RemoteScene {
     if (!this.ctx) throw new Error("no 2D canvas");
     this.ratio = Math.min(window.devicePixelRatio || 1, 2);
     this._w = this._h = -1;
+    // the canvas's size is read only after the observer reports a change: reading clientWidth at
+    // every frame, right after the force bar's style changed, forced a style and layout pass in
+    // the middle of the frame (0.3 ms each, twice per frame, in a Chrome trace)
+    this._sizeDirty = true;
+    if (window.ResizeObserver) new ResizeObserver(() => { this._sizeDirty = true; }).observe(canvas);
     this.dirty = true;
     this.contact = false;
     this.tool = [0, 0, 0.1];
@@ -142,8 +147,10 @@ export class RemoteScene {
   }
 
   resize() {
+    if (!this._sizeDirty && window.ResizeObserver) return;
     const w = this.canvas.clientWidth, h = this.canvas.clientHeight;
-    if (w === 0 || h === 0) return;
+    if (w === 0 || h === 0) return;  // hidden (image frames shown): read again when it is shown
+    this._sizeDirty = false;
     if (this._w !== w || this._h !== h) {
       this._w = w; this._h = h;
       this.canvas.width = Math.round(w * this.ratio);
@@ -155,6 +162,7 @@ export class RemoteScene {
   setResolution(ratio) {
     this.ratio = ratio;
     this._w = -1;
+    this._sizeDirty = true;
     this.dirty = true;
   }
 

@@ -178,13 +178,22 @@ def run_op(tmp: Path, key: str, port: int, cond: str, i: int, browser, realtime:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=3)
+    ap.add_argument("--top-nice", type=int, default=0,
+                    help="nice value of a TOP at normal priority, -20..19 (negative values need privileges)")
+    ap.add_argument("--conditions", default="none,console,browser",
+                    help="conditions run, in this order, each --runs times (comma list of none, console, browser)")
     ap.add_argument("--realtime", default=",".join(sorted(REALTIME_STATIONS)),
                     help="stations that ask for SCHED_FIFO (comma list of op, top, relay; 'none'); default: as "
                          "'mdteleop console' runs them (console.local.REALTIME_STATIONS)")
     a = ap.parse_args()
     realtime = set() if a.realtime == "none" else set(a.realtime.split(","))
-    if not realtime <= {"op", "top", "relay"} or a.runs < 1:
-        print(f"bench_console: --realtime {a.realtime!r} must name op, top, relay (or none); --runs >= 1", file=sys.stderr)
+    conds = a.conditions.split(",")
+    if not -20 <= a.top_nice <= 19:
+        print(f"bench_console: --top-nice {a.top_nice} not in -20..19", file=sys.stderr)
+        sys.exit(2)
+    if not realtime <= {"op", "top", "relay"} or not 1 <= a.runs <= 100 or not set(conds) <= {"none", "console", "browser"}:
+        print(f"bench_console: --realtime {a.realtime!r} must name op, top, relay (or none), --conditions "
+              f"{a.conditions!r} none, console, browser; --runs {a.runs} in 1..100", file=sys.stderr)
         sys.exit(2)
     print(f"SCHED_FIFO for: {', '.join(sorted(realtime)) or 'none'}", flush=True)
     from playwright.sync_api import sync_playwright
@@ -196,6 +205,9 @@ def main() -> None:
     key = str(keygen(tmp / "k.key"))
     top = subprocess.Popen(CLI + ["top", "--listen", "127.0.0.1:0", "--key", key, *SCENARIO,
                                  *_rt_flag("top", realtime)], stderr=open(tmp / "top.err", "w"))
+    if a.top_nice:  # the TOP's loop runs in its main thread (Linux: the nice value of that thread)
+        os.setpriority(os.PRIO_PROCESS, top.pid, a.top_nice)
+        print(f"TOP nice {a.top_nice}", flush=True)
     tport = _wait(tmp / "top.err", r"listening on 127\.0\.0\.1:(\d+)", top).group(1)
     relay = subprocess.Popen(CLI + ["relay", "--listen", "127.0.0.1:0", "--to", f"127.0.0.1:{tport}", "--delay", "200ms",
                                    *_rt_flag("relay", realtime)],
@@ -206,7 +218,7 @@ def main() -> None:
         with sync_playwright() as p:
             b = launch(p)
             for i in range(a.runs):
-                for cond in ("none", "console", "browser"):
+                for cond in conds:
                     r = run_op(tmp, key, rport, cond, i, b if cond == "browser" else None, realtime)
                     results.append(r)
                     print(f"{cond:8s} run {i}: jitter p99 {r['jitter_p99_us']:.1f} us, missed {r['missed']}, cost p50 "
@@ -224,7 +236,7 @@ def main() -> None:
                 if " Hz: " in ln or ln.startswith(("forward ", "backward ")):
                     print(ln)
     print("\ncondition  jitter p99 [us]  missed  cost p50/p99 [us]  gap max [ms]  console CPU (serving; start-up)")
-    for cond in ("none", "console", "browser"):
+    for cond in conds:
         rs = [r for r in results if r["cond"] == cond]
         med = {k: statistics.median(r[k] for r in rs) for k in ("jitter_p99_us", "missed", "cost_p50_us", "cost_p99_us", "gap_max_ms")}
         cpu = [r["console_cpu"] for r in rs if "console_cpu" in r]

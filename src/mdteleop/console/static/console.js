@@ -233,8 +233,10 @@ function frame() {
         { t_feed: s.t_feed_wall ? s.t_feed_wall * 1e3 : null, t_send: s.t_send_wall * 1e3, t_page_recv: s.t_page_recv });
     }
   }
+  let drewScene = false;
   if (scene && !mdt.imageMode) {
     const ms = scene.render();
+    drewScene = ms > 0;
     const last = mdt.paints[mdt.paints.length - 1];
     if (last && last.t_paint === tPaint) {
       last.t_drawn = serverNowMs();  // the draw calls are issued
@@ -247,7 +249,10 @@ function frame() {
     if (ms) { mdt.renderMs.push(ms); if (mdt.renderMs.length > 120) mdt.renderMs.shift(); }
   }
   const tNow = performance.now();
-  if (plotDirty && tNow - lastPlotAt >= PLOT_EVERY_MS) {
+  // the plot is drawn in a refresh without a new video frame (30 fps video leaves every other one
+  // free at 60 Hz), so that its draw and canvas hand-over do not delay the frame; overdue after 2 periods
+  const plotDue = tNow - lastPlotAt >= (drewScene ? 2 * PLOT_EVERY_MS : PLOT_EVERY_MS);
+  if (plotDirty && plotDue) {
     drawPlot(); plotDirty = false; lastPlotAt = tNow;
     mdt.plotMs.push(performance.now() - tNow); if (mdt.plotMs.length > 120) mdt.plotMs.shift();
   }
@@ -366,11 +371,27 @@ function peakNow() {
   return n ? Math.max(...forceF.slice(Math.max(0, n - 20))) : 0;
 }
 
+// The plot gets at most one point per CSS pixel column of its width: the force comes at 250 Hz,
+// 1300 samples in 5 s for 400-600 columns. Each column keeps its largest force at that
+// force's time, so no peak (and no crossing of the limit line) is lost.
+function decimate(ts, fs, cols) {
+  const n = ts.length, step = Math.ceil(n / Math.max(1, cols));
+  if (step <= 1) return [ts, fs];
+  const t = [], f = [];
+  for (let i = 0; i < n; i += step) {
+    let k = i;
+    for (let j = i + 1; j < Math.min(n, i + step); j++) if (fs[j] > fs[k]) k = j;
+    t.push(ts[k]); f.push(fs[k]);
+  }
+  return [t, f];
+}
+
 function drawPlot() {
   if (!plot || !forceT.length) return;
-  const lim = forceT.map(() => mdt.forceLimit);
+  const [t, f] = decimate(forceT, forceF, plot.width);
+  const lim = t.map(() => mdt.forceLimit);
   plot.batch(() => {
-    plot.setData([forceT, forceF, lim], false);
+    plot.setData([t, f, lim], false);
     plot.setScale("x", { min: lastForceT - HISTORY_S, max: lastForceT });
   });
 }

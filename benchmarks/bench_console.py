@@ -13,8 +13,8 @@ Prints per condition the OP loop's period jitter p99, missed ticks, step cost p5
 longest gap (from ``op --json``, median over the runs), and for ``browser`` the console's
 added display latency (OP receive -> the frame handed to the browser's compositor, p50/p95
 over every frame drawn after the first second, and by stage), the CPU share of the console
-process (utime + stime over the run's wall time) and of every process on the machine while
-the browser draws (who competes for the two cores), and the page's clock offset estimate
+process (utime + stime over the run's wall time) and of every process on the machine in each
+run (who competes for the two cores), and the page's clock offset estimate
 with its bound (half the best ping round trip): page and process share one host's clock.
 
 The end of the display latency is when a task the page posts right after its draw calls
@@ -149,13 +149,13 @@ def run_op(tmp: Path, key: str, port: int, cond: str, i: int, browser, realtime:
             # each OP start, and counted in the share of a 7 s trial it looked like a busy poll
             cpu0, t0 = _cpu_s(cpid), time.monotonic()
             out["console_start_cpu_s"] = cpu0
-    procs0 = (_cpu_all(), time.monotonic()) if page is not None else None
+    procs0 = (_cpu_all(), time.monotonic())
     last = None
     t_scan = time.monotonic()
     while op.poll() is None:
         if cpid is not None and _cpu_s(cpid) is not None:
             last = (_cpu_s(cpid), time.monotonic())
-        if page is not None and (time.monotonic() - t_scan >= PROC_SCAN_S or "procs" not in out):
+        if time.monotonic() - t_scan >= PROC_SCAN_S or "procs" not in out:
             # a scan of every process costs about 6 ms of CPU: every 2 s, not at each poll, so that
             # the benchmark's own sampling stays out of the two cores it measures (0.3 % of a core)
             t_scan = time.monotonic()
@@ -178,6 +178,7 @@ def run_op(tmp: Path, key: str, port: int, cond: str, i: int, browser, realtime:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=3)
+    ap.add_argument("--json", type=Path, default=None, help="write every run's figures and the page's frame records here")
     ap.add_argument("--top-nice", type=int, default=0,
                     help="nice value of a TOP at normal priority, -20..19 (negative values need privileges)")
     ap.add_argument("--conditions", default="none,console,browser",
@@ -235,6 +236,8 @@ def main() -> None:
             for ln in (tmp / name).read_text(errors="replace").splitlines():
                 if " Hz: " in ln or ln.startswith(("forward ", "backward ")):
                     print(ln)
+    if a.json is not None:
+        a.json.write_text(json.dumps({"realtime": sorted(realtime), "top_nice": a.top_nice, "runs": results}))
     print("\ncondition  jitter p99 [us]  missed  cost p50/p99 [us]  gap max [ms]  console CPU (serving; start-up)")
     for cond in conds:
         rs = [r for r in results if r["cond"] == cond]
@@ -257,7 +260,7 @@ def main() -> None:
     emulated_delay(results)
     for r in results:
         if "procs" in r:
-            print(f"\nCPU share while the browser draws (run of {r['cond']}; 100 % = one of {os.cpu_count()} cores): "
+            print(f"\nCPU share, {r['cond']} (100 % = one of {os.cpu_count()} cores): "
                   + ", ".join(f"{k} {100 * v:.0f} %" for k, v in sorted(r["procs"].items(), key=lambda kv: -kv[1])))
         if r.get("draw_ms"):
             sc, pl = r["draw_ms"]

@@ -371,27 +371,11 @@ function peakNow() {
   return n ? Math.max(...forceF.slice(Math.max(0, n - 20))) : 0;
 }
 
-// The plot gets at most one point per CSS pixel column of its width: the force comes at 250 Hz,
-// 1300 samples in 5 s for 400-600 columns. Each column keeps its largest force at that
-// force's time, so no peak (and no crossing of the limit line) is lost.
-function decimate(ts, fs, cols) {
-  const n = ts.length, step = Math.ceil(n / Math.max(1, cols));
-  if (step <= 1) return [ts, fs];
-  const t = [], f = [];
-  for (let i = 0; i < n; i += step) {
-    let k = i;
-    for (let j = i + 1; j < Math.min(n, i + step); j++) if (fs[j] > fs[k]) k = j;
-    t.push(ts[k]); f.push(fs[k]);
-  }
-  return [t, f];
-}
-
 function drawPlot() {
   if (!plot || !forceT.length) return;
-  const [t, f] = decimate(forceT, forceF, plot.width);
-  const lim = t.map(() => mdt.forceLimit);
+  const lim = forceT.map(() => mdt.forceLimit);
   plot.batch(() => {
-    plot.setData([t, f, lim], false);
+    plot.setData([forceT, forceF, lim], false);
     plot.setScale("x", { min: lastForceT - HISTORY_S, max: lastForceT });
   });
 }

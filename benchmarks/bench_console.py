@@ -52,6 +52,7 @@ from mdteleop.console.local import REALTIME_STATIONS
 CLI = [sys.executable, "-m", "mdteleop.cli.main"]
 SCENARIO = ["--task", "liver", "--stiffness", "1N/cm,5N/cm,25N/cm", "--k-init", "5N/cm"]
 TICK_S = os.sysconf("SC_CLK_TCK")
+TARGET_MS = 1000.0 / 60.0 + 10.0  # [ms] display latency target at p95: one refresh at 60 Hz + 10 ms
 PROC_SCAN_S = 2.0  # [s] between two scans of every process's CPU time while the browser draws
 
 
@@ -246,6 +247,10 @@ def main() -> None:
         st = [r["console_start_cpu_s"] for r in rs if "console_start_cpu_s" in r]
         print(f"{cond:9s}  {med['jitter_p99_us']:15.1f}  {med['missed']:6.0f}  {med['cost_p50_us']:7.1f}/{med['cost_p99_us']:<9.1f}"
               f"  {med['gap_max_ms']:12.1f}  {'%.1f %%; %.2f s' % (100 * statistics.median(cpu), statistics.median(st)) if cpu else '-'}")
+    meds = {}
+    for cond in conds:
+        rs = [r for r in results if r["cond"] == cond]
+        meds[cond] = {k: statistics.median(r[k] for r in rs) for k in ("jitter_p99_us", "missed")}
     lat = []
     for r in results:
         ps = [q for q in r.get("paints", []) if q.get("t_op_recv")]
@@ -258,6 +263,16 @@ def main() -> None:
               f"p50 {np.median(lat):.1f} ms, p95 {np.percentile(lat, 95):.1f} ms (target <= 26.7 ms)")
         stages(results)
     emulated_delay(results)
+    # the two targets, each with its verdict (medians over the runs; the spread between runs of one
+    # condition is printed above)
+    if "browser" in meds and "console" in meds:
+        b, c = meds["browser"], meds["console"]
+        for k, name in (("jitter_p99_us", "OP loop jitter p99"), ("missed", "missed ticks")):
+            ok = b[k] <= 1.2 * c[k]
+            print(f"target: {name} with a browser {b[k]:.1f} vs {c[k]:.1f} without (<= +20 %): {'met' if ok else 'NOT met'}")
+    if len(lat):
+        p95 = float(np.percentile(lat, 95))
+        print(f"target: display latency p95 {p95:.1f} ms <= 26.7 ms: {'met' if p95 <= TARGET_MS else 'NOT met'}")
     for r in results:
         if "procs" in r:
             print(f"\nCPU share, {r['cond']} (100 % = one of {os.cpu_count()} cores): "

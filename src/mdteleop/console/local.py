@@ -169,35 +169,36 @@ async def spawn_child(workdir: Path, name: str, args: list[str], pattern: str | 
     raise failure(f"{name} did not start within {START_TIMEOUT_S:g} s")
 
 
-# The local children that ask for SCHED_FIFO. The browser that shows the console runs on the same
-# cores, at normal priority: every real-time thread takes the cores from it whenever it wakes. The
-# OP's loop is the one the person's hand is in, and the relay keeps the emulated delay (it waits
-# in select(), no busy-wait); the TOP, the simulated remote side whose loop busy-waits 200 us of
-# every period, runs at normal priority. Measured on two cores (docs/console.md, "Real-time
-# priority in the local demo"): display latency p95 46.6 -> 24.4 ms, the OP loop unchanged, the
-# relay's delay error p95 1.2 ms; the TOP misses 2-3 % of its ticks instead of 0.2-0.4 %.
+# The children of ``mdteleop console`` that ask for SCHED_FIFO. The browser that shows the
+# console runs on the same cores at normal priority, and every real-time thread takes a core from
+# it whenever it wakes. The OP's loop is the one the person's hand is in, and the relay keeps the
+# emulated delay (it waits in select(), no busy-wait); the TOP, the simulated remote side whose
+# loop busy-waits 200 us of every period, runs at normal priority. Measured on two cores, five
+# interleaved pairs of runs (docs/console.md, "Real-time priority in the local demo"): display
+# latency p95 34.0 -> 26.3 ms, the relay's delay error unchanged (p95 1.5 ms); the TOP's loop
+# misses 5-9 % of its ticks beside the drawing browser instead of 0.3 %.
 REALTIME_STATIONS = frozenset({"op", "relay"})
 
 
 def realtime_flags(station: str) -> list[str]:
-    """``--no-realtime`` for a local child that does not get SCHED_FIFO (:data:`REALTIME_STATIONS`)."""
+    """``--no-realtime`` for a child of ``mdteleop console`` that does not get SCHED_FIFO
+    (:data:`REALTIME_STATIONS`), else nothing."""
     return [] if station in REALTIME_STATIONS else ["--no-realtime"]
 
 
 def local_top_args(key: Path | str, *extra: str) -> list[str]:
     """Arguments of a loopback ``mdteleop top`` that serves many sessions: no scenario flags,
     so every trial's (or study round's) OP proposes its session in the handshake
-    (:mod:`mdteleop.rt.session`) and the TOP keeps only its own limits; real-time priority
-    as :data:`REALTIME_STATIONS` says. Wait for :data:`TOP_READY` (group 1: the port)."""
-    return ["top", "--listen", "127.0.0.1:0", "--key", str(key), *realtime_flags("top"), *extra]
+    (:mod:`mdteleop.rt.session`) and the TOP keeps only its own limits. Wait for
+    :data:`TOP_READY` (group 1: the port)."""
+    return ["top", "--listen", "127.0.0.1:0", "--key", str(key), *extra]
 
 
 def local_relay_args(to: str, round_trip_s: float) -> list[str]:
     """Arguments of a loopback ``mdteleop relay`` to ``to`` (HOST:PORT) with half of the round
     trip ``round_trip_s`` [s] each way. Wait for :data:`RELAY_READY` (group 1: the port)."""
     half = f"{round_trip_s / 2 * 1e3:g}ms"
-    return ["relay", "--listen", "127.0.0.1:0", "--to", to, "--delay-forward", half, "--delay-backward", half,
-            *realtime_flags("relay")]
+    return ["relay", "--listen", "127.0.0.1:0", "--to", to, "--delay-forward", half, "--delay-backward", half]
 
 
 TOP_READY = r"listening on 127\.0\.0\.1:(\d+)"
@@ -285,7 +286,7 @@ class LocalConsole:
         if "top" in need or self.top is None:
             if self.top is not None:
                 await self.top.stop()
-            args = local_top_args(self.key, "--camera", self.camera, *self._top_extra)
+            args = local_top_args(self.key, "--camera", self.camera, *realtime_flags("top"), *self._top_extra)
             args += self._common()  # the same rate and frame rate on both sides
             self.top_starts += 1
             if self.keep:
@@ -296,8 +297,8 @@ class LocalConsole:
         if "relay" in need or self.relay is None:
             if self.relay is not None:
                 await self.relay.stop()
-            self.relay, m = await self._spawn("relay", local_relay_args(f"127.0.0.1:{self.top_port}", s.delay_ms * 1e-3),
-                                              RELAY_READY)
+            self.relay, m = await self._spawn("relay", local_relay_args(f"127.0.0.1:{self.top_port}", s.delay_ms * 1e-3)
+                                              + realtime_flags("relay"), RELAY_READY)
             self.relay_port = int(m.group(1))
         self._running_settings = s
 

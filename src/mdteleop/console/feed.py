@@ -89,14 +89,13 @@ ARM = struct.Struct("<cxxxI")  # type, request counter (increases per operator a
 CONTROL = struct.Struct("<cB")  # type, controller present (1) or not (0)
 
 
-
 @functools.cache
 def _op_layout():
     """(index of each field of the OP station's state tuple, ``core.messages``), for the loop's end.
 
     Imported on first use, not with this module: the console process reads the feed without
-    the OP's numeric stack (numpy, numba, the MCAP log), which cost it 0.4 s of CPU at every
-    start, taken from the two cores just as the OP's loop starts."""
+    the OP's numeric stack (numpy, numba, the MCAP log): its start-up took 0.56 s of CPU with
+    them, 0.24 s without, on the same cores and just as the OP's loop starts."""
     from mdteleop.core import messages as M
     from mdteleop.stations import op as OPS
 

@@ -22,7 +22,7 @@ def test_settings_offer_the_three_methods_and_a_change_restarts_only_the_relay_f
 def test_local_children_real_time_priority_leaves_the_browser_room(tmp_path):
     """In the one-command demo the OP's loop (the hand's) and the relay (the emulated delay) ask
     for SCHED_FIFO; the TOP, which busy-waits, runs at normal priority beside the browser. The
-    helpers other local runners share (the study) keep their own choice."""
+    argument builders the study's local runs share keep their own choice."""
     import asyncio
 
     from mdteleop.console import local as L

@@ -169,6 +169,23 @@ async def spawn_child(workdir: Path, name: str, args: list[str], pattern: str | 
     raise failure(f"{name} did not start within {START_TIMEOUT_S:g} s")
 
 
+# The children of ``mdteleop console`` that ask for SCHED_FIFO. The browser that shows the
+# console runs on the same cores at normal priority, and every real-time thread takes a core from
+# it whenever it wakes. The OP's loop is the one the person's hand is in, and the relay keeps the
+# emulated delay (it waits in select(), no busy-wait); the TOP, the simulated remote side whose
+# loop busy-waits 200 us of every period, runs at normal priority. Measured on two cores, five
+# interleaved pairs of runs (docs/console.md, "Real-time priority in the local demo"): display
+# latency p95 34.0 -> 26.3 ms, the relay's delay error unchanged (p95 1.5 ms); the TOP's loop
+# misses 5-9 % of its ticks beside the drawing browser instead of 0.3 %.
+REALTIME_STATIONS = frozenset({"op", "relay"})
+
+
+def realtime_flags(station: str) -> list[str]:
+    """``--no-realtime`` for a child of ``mdteleop console`` that does not get SCHED_FIFO
+    (:data:`REALTIME_STATIONS`), else nothing."""
+    return [] if station in REALTIME_STATIONS else ["--no-realtime"]
+
+
 def local_top_args(key: Path | str, *extra: str) -> list[str]:
     """Arguments of a loopback ``mdteleop top`` that serves many sessions: no scenario flags,
     so every trial's (or study round's) OP proposes its session in the handshake
@@ -269,7 +286,7 @@ class LocalConsole:
         if "top" in need or self.top is None:
             if self.top is not None:
                 await self.top.stop()
-            args = local_top_args(self.key, "--camera", self.camera, *self._top_extra)
+            args = local_top_args(self.key, "--camera", self.camera, *realtime_flags("top"), *self._top_extra)
             args += self._common()  # the same rate and frame rate on both sides
             self.top_starts += 1
             if self.keep:
@@ -280,8 +297,8 @@ class LocalConsole:
         if "relay" in need or self.relay is None:
             if self.relay is not None:
                 await self.relay.stop()
-            self.relay, m = await self._spawn("relay", local_relay_args(f"127.0.0.1:{self.top_port}", s.delay_ms * 1e-3),
-                                              RELAY_READY)
+            self.relay, m = await self._spawn("relay", local_relay_args(f"127.0.0.1:{self.top_port}", s.delay_ms * 1e-3)
+                                              + realtime_flags("relay"), RELAY_READY)
             self.relay_port = int(m.group(1))
         self._running_settings = s
 
@@ -332,7 +349,7 @@ class LocalConsole:
         self.server.attach_feed(con_end)
         args = ["op", "--connect", f"127.0.0.1:{self.relay_port}", "--key", str(self.key), "--device", "pointer",
                 "--console-feed-fd", str(op_end.fileno()), *s.scenario_flags(), "--duration", f"{TRIAL_MAX_S:g}s",
-                "--connect-timeout", "60s", "--quiet", *self._common()]
+                "--connect-timeout", "60s", "--quiet", *realtime_flags("op"), *self._common()]
         json_path = self.workdir / f"trial-{a:03d}.json"
         args += ["--json", str(json_path)]
         if self.keep:

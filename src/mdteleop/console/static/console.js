@@ -29,14 +29,14 @@ const mdt = window.mdt = {      // state for people debugging and for the browse
   connected: false, role: "none", cid: null, mode: null, config: null, state: null, lastStateAt: 0,
   paints: [], lat: { console: [], capture: [] }, stats: {}, offsetMs: 0, rttMs: null, events: [],
   local: null, result: null, view: null, imageMode: false, framesDropped: 0, framesPainted: 0, opEnded: false,
-  forceLimit: 4.0, sent: 0, renderMs: [],
+  forceLimit: 4.0, sent: 0, renderMs: [], plotMs: [],
 };
 
 let ws = null, scene = null, plot = null;
 let pendingState = null, drawnVideoSeq = null, imageSeq = 0;
 let forceT = [], forceF = [];
 let lastForceT = -Infinity, plotDirty = false, lastPlotAt = 0, lastStatusAt = 0;
-let audio = null;
+let audio = null, shownImageMode = null;
 // frames drawn whose hand-over to the compositor is still to be stamped (see frame())
 const presentQueue = [], presentChannel = new MessageChannel();
 presentChannel.port1.onmessage = () => { const p = presentQueue.shift(); if (p) p.t_presented = serverNowMs(); };
@@ -219,8 +219,11 @@ function frame() {
   const s = mdt.state;
   // image frames (a camera at the TOP) replace the drawn scene while they come (drawn in onImage)
   if (mdt.imageMode && nowWallMs() - mdt.lastImageAt > 1500) mdt.imageMode = false;
-  $("image").hidden = !mdt.imageMode;
-  $("scene").hidden = mdt.imageMode;
+  if (shownImageMode !== mdt.imageMode) {  // toggled on a change only (an attribute write per frame restyles)
+    shownImageMode = mdt.imageMode;
+    $("image").hidden = !mdt.imageMode;
+    $("scene").hidden = mdt.imageMode;
+  }
   if (s && s.video && s.video.seq !== drawnVideoSeq && scene) {
     drawnVideoSeq = s.video.seq;
     scene.update(s.video);
@@ -230,8 +233,10 @@ function frame() {
         { t_feed: s.t_feed_wall ? s.t_feed_wall * 1e3 : null, t_send: s.t_send_wall * 1e3, t_page_recv: s.t_page_recv });
     }
   }
+  let drewScene = false;
   if (scene && !mdt.imageMode) {
     const ms = scene.render();
+    drewScene = ms > 0;
     const last = mdt.paints[mdt.paints.length - 1];
     if (last && last.t_paint === tPaint) {
       last.t_drawn = serverNowMs();  // the draw calls are issued
@@ -244,7 +249,13 @@ function frame() {
     if (ms) { mdt.renderMs.push(ms); if (mdt.renderMs.length > 120) mdt.renderMs.shift(); }
   }
   const tNow = performance.now();
-  if (plotDirty && tNow - lastPlotAt >= PLOT_EVERY_MS) { drawPlot(); plotDirty = false; lastPlotAt = tNow; }
+  // the plot is drawn in a refresh without a new video frame (30 fps video leaves every other one
+  // free at 60 Hz), so that its draw and canvas hand-over do not delay the frame; overdue after 2 periods
+  const plotDue = tNow - lastPlotAt >= (drewScene ? 2 * PLOT_EVERY_MS : PLOT_EVERY_MS);
+  if (plotDirty && plotDue) {
+    drawPlot(); plotDirty = false; lastPlotAt = tNow;
+    mdt.plotMs.push(performance.now() - tNow); if (mdt.plotMs.length > 120) mdt.plotMs.shift();
+  }
   adaptResolution(tNow);
   sound(s);
 }

@@ -21,13 +21,16 @@ def make_dtype(spec: list[tuple[str, str]]) -> np.dtype:
 
 def make_record(dtype: np.dtype, values: Mapping[str, float] | None = None, **kw: float) -> np.ndarray:
     """A length-1 structured array of ``dtype``, zeroed, with the given fields set."""
-    rec = np.zeros(1, dtype=dtype)
-    merged = dict(values or {})
-    merged.update(kw)
-    for name in merged:
-        if name not in dtype.fields:
+    # a zeroed bytearray viewed as the record: ~0.4 µs, where np.zeros of a structured dtype
+    # takes ~3 µs (it inspects every field), and a simulated trial builds sixteen records;
+    # the array is writeable and typed by numba exactly as np.zeros' would be
+    rec = np.frombuffer(bytearray(dtype.itemsize), dtype=dtype)
+    merged = {**values, **kw} if values else kw
+    if merged:
+        if not merged.keys() <= dtype.fields.keys():
+            name = next(n for n in merged if n not in dtype.fields)
             raise KeyError(f"unknown field {name!r} for record with fields {', '.join(dtype.names)}")
-    if merged:  # one assignment of all fields (in field order), each cast as its own assignment would
+        # one assignment of all fields (in field order), each cast as its own assignment would
         rec[0] = tuple(merged.get(name, 0) for name in dtype.names)
     return rec
 

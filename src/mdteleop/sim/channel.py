@@ -68,8 +68,7 @@ class ChannelBuffers:
 
     def __init__(self, params: np.ndarray, slot_capacity: int = 8):
         self.p = params
-        self.st = make_record(CHANNEL_STATE)
-        self.st[0]["last_deliver"] = -1
+        self.st = make_record(CHANNEL_STATE, last_deliver=-1)
         w = wheel_size(params)
         self.wheel = np.zeros((w, slot_capacity, MSG_LEN))
         self.count = np.zeros(w, dtype=np.int64)

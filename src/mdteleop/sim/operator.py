@@ -83,12 +83,9 @@ TR_COLS = 6
 
 
 def new_operator_state(x0: tuple[float, float, float]) -> np.ndarray:
-    st = make_record(OPERATOR_STATE)
-    st[0]["xh_x"], st[0]["xh_y"], st[0]["xh_z"] = x0
-    st[0]["t_haptic_s"] = -1.0
-    st[0]["t_visual_s"] = -1.0
-    st[0]["perc_head"] = -1
-    return st
+    # one record assignment, not a field at a time (each ~0.4 µs from Python)
+    return make_record(OPERATOR_STATE, xh_x=x0[0], xh_y=x0[1], xh_z=x0[2], t_haptic_s=-1.0, t_visual_s=-1.0,
+                       perc_head=-1)
 
 
 @njit(cache=True, error_model="numpy")

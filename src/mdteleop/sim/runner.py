@@ -292,12 +292,12 @@ def build_params(sc: Scenario) -> dict[str, np.ndarray]:
                       wait_tol_m=o.wait_tol_m, hover_height_m=o.hover_height_m, v_move_m_per_s=o.v_move_m_per_s,
                       idle_s=o.idle_s, weber_stiffness=o.weber_stiffness, nx=n[0], ny=n[1], nz=n[2], d_m=d,
                       perception_lag_ticks=int(o.perception_delay_s / dt + 0.5))
-    ch = []
     net = sc.network
-    for delay in (net.forward_s, net.backward_s, net.backward_s, net.backward_s):
-        ch.append(C.channel_params(delay, dt, jitter_s=net.jitter_s, reorder=net.reorder, loss=net.loss,
-                                   duplicate=net.duplicate, burst=net.burst, burst_len=net.burst_len))
-    return {"op": op_p, "top": top_p, "world": w_p, "operator": o_p, "channels": ch,
+    fwd, bwd = (C.channel_params(delay, dt, jitter_s=net.jitter_s, reorder=net.reorder, loss=net.loss,
+                                 duplicate=net.duplicate, burst=net.burst, burst_len=net.burst_len)
+                for delay in (net.forward_s, net.backward_s))
+    # the three backward streams share one (read-only) parameter record
+    return {"op": op_p, "top": top_p, "world": w_p, "operator": o_p, "channels": [fwd, bwd, bwd, bwd],
             "targets": targets, "start": start}
 
 

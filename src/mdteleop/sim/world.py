@@ -89,14 +89,11 @@ def camera_queue(p: np.ndarray) -> np.ndarray:
 
 
 def new_world_state(p: np.ndarray, slave_x0: tuple[float, float, float]) -> np.ndarray:
-    st = make_record(WORLD_STATE)
-    s = st[0]
     q = p[0]
-    s["xs_x"], s["xs_y"], s["xs_z"] = slave_x0
-    s["xd_x"], s["xd_y"], s["xd_z"] = q["dev_x0"], q["dev_y0"], q["dev_z0"]
-    s["xm_x"], s["xm_y"], s["xm_z"] = q["dev_x0"], q["dev_y0"], q["dev_z0"]
-    s["cam_head"] = -1
-    return st
+    x0, y0, z0 = q["dev_x0"], q["dev_y0"], q["dev_z0"]
+    # one record assignment, not a field at a time (each ~0.4 µs from Python)
+    return make_record(WORLD_STATE, xs_x=slave_x0[0], xs_y=slave_x0[1], xs_z=slave_x0[2],
+                       xd_x=x0, xd_y=y0, xd_z=z0, xm_x=x0, xm_y=y0, xm_z=z0, cam_head=-1)
 
 
 def default_sensor_geometry(tilt_rad: float = 0.17, spread_m: float = 0.03, up_m: float = 0.02) -> np.ndarray:

@@ -289,14 +289,9 @@ def new_op_map(n_cells: int, k_init_n_per_m: float | np.ndarray) -> np.ndarray:
 
 
 def new_op_state() -> np.ndarray:
-    st = make_record(OP_STATE)
-    st[0]["plane_seq"] = -1.0
-    st[0]["tele_seq"] = -1.0
-    st[0]["video_seq"] = -1.0
-    st[0]["echo_seq"] = -1.0
-    st[0]["hist_head"] = -1
-    st[0]["cell"] = 0
-    return st
+    # one record assignment, not a field at a time (each ~0.4 µs from Python)
+    return make_record(OP_STATE, plane_seq=-1.0, tele_seq=-1.0, video_seq=-1.0, echo_seq=-1.0, hist_head=-1,
+                       cell=0)
 
 
 def history_length(p: np.ndarray, max_delay_s: float = 4.0) -> int:

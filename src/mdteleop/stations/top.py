@@ -477,16 +477,14 @@ def top_step(
     return n_out
 
 
+# plane_basis of the stand-in plane n = z (see top_step), used until the first estimate
+_E_Z = dict(zip(("e1x", "e1y", "e1z", "e2x", "e2y", "e2z"), plane_basis(0.0, 0.0, 1.0)))
+
+
 def new_top_state() -> np.ndarray:
-    st = make_record(TOP_STATE)
-    st[0]["cmd_seq"] = -1.0
-    st[0]["fit_head"] = -1
-    st[0]["t_refresh_s"] = 0.0
-    st[0]["armed"] = 1
-    st[0]["t_cmd_recv_s"] = -np.inf
-    e = plane_basis(0.0, 0.0, 1.0)  # the stand-in plane's (see top_step) until the first estimate
-    st[0]["e1x"], st[0]["e1y"], st[0]["e1z"], st[0]["e2x"], st[0]["e2y"], st[0]["e2z"] = e
-    return st
+    # one record assignment, not a field at a time (each ~0.4 µs from Python)
+    return make_record(TOP_STATE, _E_Z, cmd_seq=-1.0, fit_head=-1, t_refresh_s=0.0, armed=1,
+                       t_cmd_recv_s=-np.inf)
 
 
 def new_cells(n_cells: int, reported_k_n_per_m: np.ndarray | None = None) -> np.ndarray:

@@ -8,7 +8,13 @@ Prints
       second of ``run_trial`` (all of it: setup, compiled loop, metrics), as a sweep runs it
       (``record=False``; target >= 4000x) and with the full time series (``record=True``,
       what ``simulate --plot`` uses); and the compiled loop's time per tick (the loop call's
-      wall time, argument passing included, over the ticks run; target <= 150 ns).
+      wall time, argument passing included, over the ticks run; target <= 150 ns);
+  (c) how many ticks of that trial carry a subnormal master velocity (the device's
+      velocity filter decays to the smallest subnormals when the quantised position stands
+      still, and stays there: each multiplication with such a value takes a ~100-cycle
+      microcode assist on this class of CPU), and the compiled loop's time per tick for the
+      same trial without position quantisation (``device_resolution_m = 0``: no stuck
+      velocity), which is the loop's cost without those assists.
 
 Run: ``python benchmarks/bench_sim.py`` (after ``pip install -e .``).
 """
@@ -61,10 +67,14 @@ def bench_op_step(n: int = 50_000) -> tuple[float, float, float]:
     return float(np.median(times)), float(np.percentile(times, 99)), per_compiled
 
 
-def bench_trial(record: bool, reps: int = 101) -> tuple[float, float, float]:
-    """(simulated seconds, real-time factor of run_trial, compiled loop ns per tick)."""
-    # a trial that lasts 5 s of simulated time: slow approach (10 cm/s) and a long press
-    sc = Scenario.model_validate({"max_duration_s": 5.0, "operator": {"velocity_m_per_s": 0.1, "press_time_s": 3.0}})
+# a trial that lasts 5 s of simulated time: slow approach (10 cm/s) and a long press
+TRIAL = {"max_duration_s": 5.0, "operator": {"velocity_m_per_s": 0.1, "press_time_s": 3.0}}
+
+
+def bench_trial(record: bool, reps: int = 101, world: dict | None = None) -> tuple[float, float, float]:
+    """(simulated seconds, real-time factor of run_trial, compiled loop ns per tick);
+    ``world``: WorldConfig fields to change."""
+    sc = Scenario.model_validate({**TRIAL, "world": world or {}})
     R.run_trial(sc, record=record)  # warm-up: compile or load the cached loop
     walls = []
     loop_walls = []
@@ -89,6 +99,14 @@ def bench_trial(record: bool, reps: int = 101) -> tuple[float, float, float]:
     return sim_s, sim_s / statistics.median(walls), statistics.median(loop_walls) / ticks * 1e9
 
 
+def subnormal_ticks() -> tuple[int, int]:
+    """(ticks whose recorded master velocity has a subnormal component, ticks) of the trial."""
+    rec = R.run_trial(Scenario.model_validate(TRIAL), record=True).rec
+    vm = rec[:, R.R_VM:R.R_VM + 3]
+    sub = (vm != 0.0) & (np.abs(vm) < np.finfo(np.float64).tiny)
+    return int(np.any(sub, axis=1).sum()), rec.shape[0]
+
+
 def main() -> None:
     med, p99, comp = bench_op_step()
     print(f"OP step (OpStation.step from Python): median {med:.2f} µs, p99 {p99:.2f} µs  (target <= 5 µs median)")
@@ -99,6 +117,10 @@ def main() -> None:
         target = "" if record else "  (targets: >= 4000x, <= 150 ns per tick)"
         print(f"trial of {sim_s:.2f} s simulated, {what}: real-time factor {rtf:.0f}x for run_trial, "
               f"compiled loop {ns_tick:.0f} ns per tick{target}")
+    n_sub, n = subnormal_ticks()
+    _, _, ns_exact = bench_trial(False, world={"device_resolution_m": 0.0})
+    print(f"ticks with a subnormal master velocity: {n_sub} of {n}; the same trial without position "
+          f"quantisation (no stuck velocity): compiled loop {ns_exact:.0f} ns per tick")
 
 
 if __name__ == "__main__":

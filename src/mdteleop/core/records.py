@@ -30,8 +30,11 @@ def make_record(dtype: np.dtype, values: Mapping[str, float] | None = None, **kw
         if not merged.keys() <= dtype.fields.keys():
             name = next(n for n in merged if n not in dtype.fields)
             raise KeyError(f"unknown field {name!r} for record with fields {', '.join(dtype.names)}")
-        # one assignment of all fields (in field order), each cast as its own assignment would
-        rec[0] = tuple(merged.get(name, 0) for name in dtype.names)
+        if len(merged) * 4 < len(dtype.names):  # a few fields (state records): one by one, ~0.25 µs each
+            for name, value in merged.items():
+                rec[name] = value
+        else:  # one assignment of all fields (in field order), each cast as its own assignment would
+            rec[0] = tuple(merged.get(name, 0) for name in dtype.names)
     return rec
 
 

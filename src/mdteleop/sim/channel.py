@@ -70,7 +70,9 @@ class ChannelBuffers:
         self.p = params
         self.st = make_record(CHANNEL_STATE, last_deliver=-1)
         w = wheel_size(params)
-        self.wheel = np.zeros((w, slot_capacity, MSG_LEN))
+        # not zeroed: a slot's rows are read only below its count, after they were written
+        # (zeroing 16-128 KB per channel was ~5 µs of each trial's set-up per channel)
+        self.wheel = np.empty((w, slot_capacity, MSG_LEN))
         self.count = np.zeros(w, dtype=np.int64)
 
 

@@ -83,7 +83,7 @@ TR_COLS = 6
 
 
 def new_operator_state(x0: tuple[float, float, float]) -> np.ndarray:
-    # one record assignment, not a field at a time (each ~0.4 µs from Python)
+    # one make_record call, not st[0][name] = value per field (~0.4 µs each from Python)
     return make_record(OPERATOR_STATE, xh_x=x0[0], xh_y=x0[1], xh_z=x0[2], t_haptic_s=-1.0, t_visual_s=-1.0,
                        perc_head=-1)
 

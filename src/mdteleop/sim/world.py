@@ -91,7 +91,7 @@ def camera_queue(p: np.ndarray) -> np.ndarray:
 def new_world_state(p: np.ndarray, slave_x0: tuple[float, float, float]) -> np.ndarray:
     q = p[0]
     x0, y0, z0 = q["dev_x0"], q["dev_y0"], q["dev_z0"]
-    # one record assignment, not a field at a time (each ~0.4 µs from Python)
+    # one make_record call, not st[0][name] = value per field (~0.4 µs each from Python)
     return make_record(WORLD_STATE, xs_x=slave_x0[0], xs_y=slave_x0[1], xs_z=slave_x0[2],
                        xd_x=x0, xd_y=y0, xd_z=z0, xm_x=x0, xm_y=y0, xm_z=z0, cam_head=-1)
 

@@ -289,7 +289,7 @@ def new_op_map(n_cells: int, k_init_n_per_m: float | np.ndarray) -> np.ndarray:
 
 
 def new_op_state() -> np.ndarray:
-    # one record assignment, not a field at a time (each ~0.4 µs from Python)
+    # one make_record call, not st[0][name] = value per field (~0.4 µs each from Python)
     return make_record(OP_STATE, plane_seq=-1.0, tele_seq=-1.0, video_seq=-1.0, echo_seq=-1.0, hist_head=-1,
                        cell=0)
 

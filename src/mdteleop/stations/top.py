@@ -482,7 +482,7 @@ _E_Z = dict(zip(("e1x", "e1y", "e1z", "e2x", "e2y", "e2z"), plane_basis(0.0, 0.0
 
 
 def new_top_state() -> np.ndarray:
-    # one record assignment, not a field at a time (each ~0.4 µs from Python)
+    # one make_record call, not st[0][name] = value per field (~0.4 µs each from Python)
     return make_record(TOP_STATE, _E_Z, cmd_seq=-1.0, fit_head=-1, t_refresh_s=0.0, armed=1,
                        t_cmd_recv_s=-np.inf)
 

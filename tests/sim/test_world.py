@@ -96,6 +96,21 @@ def test_device_force_limit_and_workspace():
     assert s["xd_z"] <= p[0]["dev_z0"] + 0.05 + 1e-12
 
 
+def test_a_device_at_rest_reports_exactly_zero_velocity():
+    """The quantised position stands still: the velocity filter decays to exactly 0.0, not to
+    a subnormal that the filter's update rounds back to itself (and that makes every
+    multiplication with it slow)."""
+    _, p, st = _world(device_resolution_m=1e-5)
+    s = st[0]
+    s["vm_x"], s["vm_y"], s["vm_z"] = 1e-300, -3e-320, 5e-324  # tiny, the last two subnormal
+    for _ in range(200):
+        W.device_integrate(s, p[0], 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    assert (s["vm_x"], s["vm_y"], s["vm_z"]) == (0.0, 0.0, 0.0)
+    s["vm_x"] = 1e-3  # a normal velocity still decays through the filter
+    W.device_integrate(s, p[0], 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    assert 0.0 < s["vm_x"] < 1e-3
+
+
 @pytest.mark.parametrize("method,asynchrony", [("mdt", 0.0), ("mdt-dt", -0.055)])
 def test_mdt_plane_does_not_jump_under_jitter(method, asynchrony):
     sc = Scenario.model_validate({"network": {"jitter_s": 0.01, "reorder": True}, "world": {"fps": 1000.0},

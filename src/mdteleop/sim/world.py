@@ -75,6 +75,12 @@ WORLD_STATE = np.dtype([
     ("cam_next", "f8"), ("cam_frame", "i8"), ("cam_head", "i8"), ("cam_count", "i8"),
 ])
 
+# The smallest normal double [-]. A device velocity below it is set to zero: when the quantised
+# position stands still, the low-pass filter's ``v + a (0 - v)`` rounds back to ``v`` once v is
+# subnormal (~5e-324), so the velocity never reaches zero, and every multiplication with a
+# subnormal is ~37x slower on common x86 CPUs (it made the simulated trial's loop ~40 % slower).
+FLOAT_MIN = 2.2250738585072014e-308
+
 CAM_QUEUE = 64  # frames in flight at least (more when fps x latency needs them)
 CAM_READY = M.MSG_LEN - 1  # column of a queued frame row holding its ready tick
 
@@ -292,3 +298,9 @@ def device_integrate(s, q, fmx: float, fmy: float, fmz: float, fhx: float, fhy: 
     s.vm_x += a * ((s.xm_x - px) / dt - s.vm_x)
     s.vm_y += a * ((s.xm_y - py) / dt - s.vm_y)
     s.vm_z += a * ((s.xm_z - pz) / dt - s.vm_z)
+    if abs(s.vm_x) < FLOAT_MIN:  # a subnormal is zero (FLOAT_MIN)
+        s.vm_x = 0.0
+    if abs(s.vm_y) < FLOAT_MIN:
+        s.vm_y = 0.0
+    if abs(s.vm_z) < FLOAT_MIN:
+        s.vm_z = 0.0

@@ -406,7 +406,7 @@ class OpRuntime:
 
         if started and self.phase in (PH_RUNNING, PH_SETTLING):
             op_state = self.device.operator_state if isinstance(self.device, SimulatedDevice) else None
-            self.recorder.add(t_trial, x, v, f, s, op_state)
+            self.recorder.add(t_trial, x, v, f, self.station.st, op_state)
 
         self._supervise(t_s, s, stale, status)
         self._advance(t_s, t_trial)

@@ -42,79 +42,108 @@ def _i(name: str) -> int:
 
 
 class OpRecorder:
-    """Grows an (n, ``R.N_REC``) array of per-tick rows in the simulator's layout.
+    """Records the OP's per-tick quantities and gives them as an (n, ``R.N_REC``) array in the
+    simulator's layout (:meth:`array`).
 
-    :meth:`add` takes the OP state record as a tuple (``op.st[0].item()``, one cheap
-    call) plus the device reading, the force sent to the device and, for the simulated
-    operator, its state tuple.
+    :meth:`add` runs in the control loop, so it only copies: the station record's words of
+    the fields the layout needs (one ``take`` from an int64 view of the record, no
+    per-field conversion) and the tick's inputs (trial time, device reading, rendered force,
+    simulated operator) into preallocated chunks of ``chunk_rows`` rows. The layout, the
+    norms and the force rate are computed once for the whole trial in :meth:`array`.
+    Building the layout row per tick cost ~8 µs at 4 kHz; the copies cost ~2 µs.
     """
 
-    I_XS = (_i("xs_x"), _i("xs_y"), _i("xs_z"))
-    I_VX = (_i("video_x"), _i("video_y"), _i("video_z"))
-    I_FE, I_SIGMA, I_D, I_K, I_PEN, I_JUMP = _i("fe_n"), _i("sigma_m"), _i("d_m"), _i("k_n_per_m"), _i("pen_m"), _i("jump_n")
-    I_VCONTACT, I_DELAY, I_ENERGY = _i("video_contact"), _i("delay_est_s"), _i("energy_j")
-    I_VSEQ, I_VCAP, I_LINK = _i("video_seq"), _i("video_t_capture_s"), _i("link_gain")
-    I_STATUS, I_VDEPTH = _i("top_status"), _i("video_depth_m")
+    # the station record's fields the layout needs, in this order (their raw 8-byte words)
+    STATE_FIELDS = ("xs_x", "xs_y", "xs_z", "fe_n", "sigma_m", "d_m", "k_n_per_m", "pen_m", "jump_n", "video_contact",
+                    "video_x", "video_y", "video_z", "delay_est_s", "energy_j", "video_seq", "video_t_capture_s",
+                    "link_gain", "top_status", "video_depth_m")
+    # the tick's inputs: trial time, master position and velocity, rendered force, operator hand and phase
+    N_IN = 14
 
     def __init__(self, chunk_rows: int = 8192) -> None:
+        if not 1 <= chunk_rows <= 1 << 20:
+            raise ValueError(f"chunk_rows={chunk_rows} not in 1..{1 << 20}")
+        dt = OPS.OP_STATE
+        if any(dt.fields[n][0].itemsize != 8 for n in dt.names) or dt.itemsize != 8 * len(dt.names):
+            raise TypeError("the OP state record must consist of 8-byte fields without padding")
+        self._idx = np.array([_i(n) for n in self.STATE_FIELDS], dtype=np.intp)
         self._chunk = int(chunk_rows)
-        self._done: list[np.ndarray] = []
-        self._cur = np.zeros((self._chunk, R.N_REC))
+        self._done: list[tuple[np.ndarray, np.ndarray]] = []
+        self._state: np.ndarray | None = None
+        self._state_words = np.zeros(0, dtype=np.int64)
+        self._new_chunk()
+
+    def _new_chunk(self) -> None:
+        self._words = np.zeros((self._chunk, len(self.STATE_FIELDS)), dtype=np.int64)
+        self._inputs = np.zeros((self._chunk, self.N_IN))
         self._n = 0
-        self._prev_t: float | None = None
-        self._prev_f = (0.0, 0.0, 0.0)
 
     def __len__(self) -> int:
-        return sum(len(c) for c in self._done) + self._n
+        return sum(len(w) for w, _ in self._done) + self._n
 
-    def add(self, t_s: float, x_m, v_m, f_n, s: tuple, operator: np.void | None = None) -> None:
-        """Record one tick at trial time ``t_s`` [s]."""
-        if self._n == self._chunk:
-            self._done.append(self._cur)
-            self._cur = np.zeros((self._chunk, R.N_REC))
-            self._n = 0
-        # the row is built as a Python list and stored with one numpy call: ~40 item
-        # assignments into a numpy row cost ~15 µs per tick, the list ~3 µs
-        r = [math.nan] * R.N_REC
-        r[R.R_T] = t_s
-        r[R.R_XM], r[R.R_XM + 1], r[R.R_XM + 2] = x_m[0], x_m[1], x_m[2]
-        r[R.R_VM], r[R.R_VM + 1], r[R.R_VM + 2] = v_m[0], v_m[1], v_m[2]
-        fx, fy, fz = f_n
-        r[R.R_FM], r[R.R_FM + 1], r[R.R_FM + 2] = fx, fy, fz
-        r[R.R_FM_NORM] = math.sqrt(fx * fx + fy * fy + fz * fz)
-        r[R.R_FM_RATE] = 0.0
-        if self._prev_t is not None and t_s > self._prev_t:
-            px, py, pz = self._prev_f
-            r[R.R_FM_RATE] = math.sqrt((fx - px) ** 2 + (fy - py) ** 2 + (fz - pz) ** 2) / (t_s - self._prev_t)
-        self._prev_t, self._prev_f = t_s, (fx, fy, fz)
-        a, b, c = self.I_XS
-        r[R.R_XS], r[R.R_XS + 1], r[R.R_XS + 2] = s[a], s[b], s[c]
-        # R_FE (the contact force vector) and R_TOP_CONTACT, R_K_EST: not seen at the OP (NaN)
-        r[R.R_FE_NORM] = s[self.I_FE]
-        r[R.R_FN_MEAS] = s[self.I_FE]
-        r[R.R_SIGMA] = s[self.I_SIGMA]
-        r[R.R_D_RENDER] = s[self.I_D] - s[self.I_SIGMA]
-        r[R.R_K] = s[self.I_K]
-        r[R.R_PEN] = s[self.I_PEN]
-        r[R.R_JUMP] = s[self.I_JUMP]
-        r[R.R_VCONTACT] = s[self.I_VCONTACT]
-        a, b, c = self.I_VX
-        r[R.R_VX], r[R.R_VX + 1], r[R.R_VX + 2] = s[a], s[b], s[c]
-        r[R.R_DELAY] = s[self.I_DELAY]
-        r[R.R_ENERGY] = s[self.I_ENERGY]
-        if operator is not None:
-            r[R.R_XH], r[R.R_XH + 1], r[R.R_XH + 2] = operator["xh_x"], operator["xh_y"], operator["xh_z"]
-            r[R.R_PHASE] = operator["phase"]
-        r[R.R_V_CAPTURE] = s[self.I_VCAP] if s[self.I_VSEQ] >= 0.0 else -1.0
-        r[R.R_LINK] = s[self.I_LINK]
-        r[R.R_TOP_STATUS] = s[self.I_STATUS]
-        r[R.R_SLAVE_PEN] = s[self.I_VDEPTH]
-        self._cur[self._n] = r
-        self._n += 1
+    def add(self, t_s: float, x_m, v_m, f_n, state: np.ndarray, operator: np.void | None = None) -> None:
+        """Record one tick at trial time ``t_s`` [s]: device position ``x_m`` [m] and velocity
+        ``v_m`` [m/s], rendered force ``f_n`` [N], the station's state ``state`` (its (1,)
+        ``OP_STATE`` array) and the simulated operator's state record (None: a real device)."""
+        n = self._n
+        if n == self._chunk:
+            self._done.append((self._words, self._inputs))
+            self._new_chunk()
+            n = 0
+        if state is not self._state:  # the station keeps its state array: its word view is made once
+            self._state, self._state_words = state, state.view(np.int64)
+        self._state_words.take(self._idx, out=self._words[n], mode="clip")  # the method: np.take dispatches
+        if operator is None:
+            xh0 = xh1 = xh2 = ph = math.nan
+        else:
+            xh0, xh1, xh2, ph = operator["xh_x"], operator["xh_y"], operator["xh_z"], operator["phase"]
+        self._inputs[n] = (t_s, x_m[0], x_m[1], x_m[2], v_m[0], v_m[1], v_m[2], f_n[0], f_n[1], f_n[2], xh0, xh1, xh2, ph)
+        self._n = n + 1
 
     def array(self) -> np.ndarray:
-        """All rows so far, (n, ``R.N_REC``)."""
-        return np.concatenate(self._done + [self._cur[: self._n]])
+        """All rows so far, (n, ``R.N_REC``); the columns the OP cannot know are NaN."""
+        words = np.concatenate([w for w, _ in self._done] + [self._words[: self._n]])
+        inp = np.concatenate([i for _, i in self._done] + [self._inputs[: self._n]])
+        st = {}
+        for j, name in enumerate(self.STATE_FIELDS):
+            col = np.ascontiguousarray(words[:, j])
+            st[name] = col.view(np.float64) if OPS.OP_STATE.fields[name][0].kind == "f" else col.astype(np.float64)
+        rec = np.full((len(inp), R.N_REC), math.nan)
+        t = inp[:, 0]
+        rec[:, R.R_T] = t
+        rec[:, R.R_XM : R.R_XM + 3] = inp[:, 1:4]
+        rec[:, R.R_VM : R.R_VM + 3] = inp[:, 4:7]
+        fx, fy, fz = inp[:, 7], inp[:, 8], inp[:, 9]
+        rec[:, R.R_FM : R.R_FM + 3] = inp[:, 7:10]
+        rec[:, R.R_FM_NORM] = np.sqrt(fx * fx + fy * fy + fz * fz)
+        # backward difference of the rendered force; 0 at the first row and where time did not advance
+        rate = np.zeros(len(t))
+        if len(t) > 1:
+            dt = np.diff(t)
+            dx, dy, dz = np.diff(fx), np.diff(fy), np.diff(fz)
+            ok = dt > 0
+            rate[1:][ok] = np.sqrt(dx * dx + dy * dy + dz * dz)[ok] / dt[ok]
+        rec[:, R.R_FM_RATE] = rate
+        rec[:, R.R_XS], rec[:, R.R_XS + 1], rec[:, R.R_XS + 2] = st["xs_x"], st["xs_y"], st["xs_z"]
+        # R_FE (the contact force vector), R_TOP_CONTACT and R_K_EST are not seen at the OP (NaN)
+        rec[:, R.R_FE_NORM] = st["fe_n"]
+        rec[:, R.R_FN_MEAS] = st["fe_n"]
+        rec[:, R.R_SIGMA] = st["sigma_m"]
+        rec[:, R.R_D_RENDER] = st["d_m"] - st["sigma_m"]
+        rec[:, R.R_K] = st["k_n_per_m"]
+        rec[:, R.R_PEN] = st["pen_m"]
+        rec[:, R.R_JUMP] = st["jump_n"]
+        rec[:, R.R_VCONTACT] = st["video_contact"]
+        rec[:, R.R_VX], rec[:, R.R_VX + 1], rec[:, R.R_VX + 2] = st["video_x"], st["video_y"], st["video_z"]
+        rec[:, R.R_DELAY] = st["delay_est_s"]
+        rec[:, R.R_ENERGY] = st["energy_j"]
+        rec[:, R.R_XH : R.R_XH + 3] = inp[:, 10:13]
+        rec[:, R.R_PHASE] = inp[:, 13]
+        rec[:, R.R_V_CAPTURE] = np.where(st["video_seq"] >= 0.0, st["video_t_capture_s"], -1.0)
+        rec[:, R.R_LINK] = st["link_gain"]
+        rec[:, R.R_TOP_STATUS] = st["top_status"]
+        rec[:, R.R_SLAVE_PEN] = st["video_depth_m"]
+        return rec
 
 
 class StreamCounter:

@@ -268,3 +268,43 @@ def test_listen_port_in_use_is_a_clear_error(net):
         Relay(server.address, client.address)
     with pytest.raises(ValueError, match="does not resolve"):
         Relay(f"{LOOPBACK}:0", "no-such-host.invalid:9")
+
+
+def test_release_slack_is_bounded():
+    for bad in (-1e-6, 2e-3, float("nan")):
+        with pytest.raises(ValueError, match="release_slack_s="):
+            Relay(f"{LOOPBACK}:0", f"{LOOPBACK}:9", release_slack_s=bad)
+
+
+def _wakeups(net, slack_s: float, n: int = 150, spacing_s: float = 0.001, delay_s: float = 0.010) -> int:
+    """The relay's wake-ups while n datagrams at a fixed spacing pass through it with ``slack_s``."""
+    client, server, make = net
+    relay = make(Impairment(delay_s=delay_s), release_slack_s=slack_s)
+    got = 0
+    for i in range(n):
+        client.send(PKT.pack(i, time.perf_counter_ns()), relay.listen_address)
+        time.sleep(spacing_s)  # sleeping, not spinning: the relay thread needs the GIL
+        got += len(server.recv_all())
+    assert wait_until(lambda: (got + len(server.recv_all())) >= n or relay.stats.forward.sent >= n, 2.0)
+    return relay.wakeups
+
+
+def test_releases_ride_on_arrivals_within_the_slack_and_never_early(net):
+    client, server, make = net
+    w0 = _wakeups(net, 0.0)
+    w1 = _wakeups(net, 1e-3)
+    # without slack every arrival and every release is a wake-up of its own (~2 per datagram);
+    # with a slack of one spacing most releases share the wake-up of a later arrival
+    assert w1 < 0.8 * w0, (w0, w1)
+    # never early, late by the slack at most (plus the scheduling of a loaded machine)
+    relay = make(Impairment(delay_s=0.020), release_slack_s=1e-3)
+    for i in range(10):
+        t0 = time.perf_counter_ns()
+        client.send(PKT.pack(i, t0), relay.listen_address)
+        got = None
+        end = time.monotonic() + 1.0
+        while got is None and time.monotonic() < end:
+            select.select([server.sock], [], [], 0.05)
+            for d, _ in server.recv_all():
+                got = (time.perf_counter_ns() - PKT.unpack_from(d)[1]) * 1e-9
+        assert got is not None and 0.020 <= got < 0.020 + 1e-3 + 0.010, got

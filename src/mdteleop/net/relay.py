@@ -32,6 +32,8 @@ from typing import Callable, TextIO
 from mdteleop.net.udp import Address, parse_hostport
 
 MAX_UDP = 65535
+RELEASE_SLACK_S = 250e-6  # [s] default lateness allowed to a release (one 4 kHz period), see Relay
+MAX_RELEASE_SLACK_S = 1e-3  # [s] its bound: small against any delay worth emulating, one 1 kHz tick
 
 
 @dataclass(frozen=True)
@@ -219,6 +221,16 @@ class Relay:
     see :attr:`listen_address`). ``client_idle_s`` [s]: another address may take over as
     the client after the current one has been silent this long (a restarted OP gets a new
     port). ``max_queue``: datagrams in flight per direction.
+
+    ``release_slack_s`` [s] (0..:data:`MAX_RELEASE_SLACK_S`, default
+    :data:`RELEASE_SLACK_S`): a datagram is released at most this long after its due time
+    instead of on a wake-up of its own, so that releases ride on the wake-ups arrivals cause
+    (every wake-up releases all that is due). Two stations sending at 4 kHz each make 8,000
+    arrivals and 8,000 releases a second; with the slack at one 4 kHz period most releases
+    share an arrival's wake-up (nearly half the wake-ups, the relay's main cost, go). The
+    kernel's timer slack and the wake-up latency already make a release tens of µs late; 0
+    wakes up for every release. Datagrams are still never released early, and the mean
+    delay in :class:`ChannelStats` is the configured (scheduled) one.
     """
 
     def __init__(
@@ -231,9 +243,14 @@ class Relay:
         seed: int = 0,
         max_queue: int = 20000,
         client_idle_s: float = 1.0,
+        release_slack_s: float = RELEASE_SLACK_S,
     ) -> None:
         if max_queue < 1:
             raise ValueError(f"max_queue={max_queue} must be >= 1")
+        if not (math.isfinite(release_slack_s) and 0.0 <= release_slack_s <= MAX_RELEASE_SLACK_S):
+            raise ValueError(f"release_slack_s={release_slack_s} not in 0..{MAX_RELEASE_SLACK_S:g} s")
+        self._slack_ns = int(round(release_slack_s * 1e9))
+        self.wakeups = 0  # returns from the loop's wait (an arrival or a release due): the relay's cost driver
         self.forward_imp = forward or Impairment()
         self.backward_imp = backward or Impairment()
         self.seed = int(seed)
@@ -348,11 +365,12 @@ class Relay:
                     break
                 self._release(now)
                 wait_ns = 50_000_000  # re-check the stop flag at least every 50 ms
-                if self._heap:
-                    wait_ns = min(wait_ns, self._heap[0][0] - now)
+                if self._heap:  # the next release, late by at most the slack unless an arrival comes first
+                    wait_ns = min(wait_ns, self._heap[0][0] + self._slack_ns - now)
                 if end_ns is not None:
                     wait_ns = min(wait_ns, end_ns - now)
                 events = sel.select(max(0, wait_ns) * 1e-9)
+                self.wakeups += 1
                 now = time.perf_counter_ns()
                 for key, _ in events:
                     self._drain(key.fileobj, key.data, now)  # type: ignore[arg-type]

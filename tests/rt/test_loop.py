@@ -6,6 +6,7 @@ accounting of missed ticks, stopping) with tolerances, not hard latency bounds.
 from __future__ import annotations
 
 import os
+import sys
 import threading
 import time
 import warnings
@@ -164,3 +165,52 @@ def test_gc_disabled_while_running_and_restored():
 def test_bad_parameters(kwargs, match):
     with pytest.raises(ValueError, match=match):
         L.RtLoop(lambda t, k: None, **kwargs)
+
+
+def test_spin_margin_settles_at_the_overshoot_quantile_plus_the_guard():
+    rng = np.random.default_rng(1)
+    m = L.SpinMargin(50_000, 200_000, guard_ns=10_000, quantile=0.9, step_ns=200.0)
+    samples = rng.uniform(20_000, 80_000, 40_000)  # overshoot uniform in 20..80 µs: p90 = 74 µs
+    margins = [m.update(int(x)) for x in samples]
+    late = np.asarray(margins[20_000:])
+    assert abs(np.median(late) - (74_000 + 10_000)) < 3_000
+    # the fraction of sleeps that overshoot the quantile tracked before them is the one asked for
+    before = np.asarray(margins[19_999:-1]) - 10_000
+    assert abs(np.mean(samples[20_000:] > before) - 0.1) < 0.02
+
+
+def test_spin_margin_stays_within_its_bounds():
+    m = L.SpinMargin(50_000, 100_000, guard_ns=10_000)
+    assert m.margin_ns == 50_000
+    for _ in range(1000):
+        got = m.update(5_000_000)  # a stalled machine: 5 ms overshoots
+    assert got == m.margin_ns == 100_000  # capped: the loop keeps sleeping most of a period
+    for _ in range(2000):
+        got = m.update(0)  # an idle machine: the sleeps wake on time
+    assert got == 10_000  # down to the guard, not below
+    with pytest.raises(ValueError, match="quantile=1.0"):
+        L.SpinMargin(0, 100, quantile=1.0)
+    with pytest.raises(ValueError, match="initial 300 max 100"):
+        L.SpinMargin(300, 100)
+
+
+def test_default_margin_adapts_and_a_fixed_one_does_not():
+    lp = L.RtLoop(lambda t, k: None, 4000.0)
+    assert lp.adaptive and lp.max_spin_ns == 100_000 and lp.spin_us == pytest.approx(50.0)
+    st = lp.run(0.3)
+    assert 10.0 <= st.spin_us <= 100.0  # adapted within its bounds (guard .. 0.4 period)
+    fixed = L.RtLoop(lambda t, k: None, 4000.0, spin_s=30e-6)
+    assert not fixed.adaptive and fixed.run(0.05).spin_us == pytest.approx(30.0)
+    assert L.RtLoop(lambda t, k: None, 1000.0).max_spin_ns == 200_000  # 1 kHz: the 200 µs bound
+
+
+def test_timer_slack_is_set_for_the_loop_and_restored():
+    if not sys.platform.startswith("linux"):
+        assert L.set_timer_slack(1000) is None
+        return
+    before = L.set_timer_slack(50_000)
+    assert before is not None
+    seen = []
+    L.RtLoop(lambda t, k: seen.append(L.set_timer_slack(L.TIMER_SLACK_NS)) or False, 1000.0).run(0.1)
+    assert seen == [L.TIMER_SLACK_NS]  # inside the loop the thread's slack is 1 µs
+    assert L.set_timer_slack(before) == 50_000  # and afterwards the one it had before

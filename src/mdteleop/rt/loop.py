@@ -1,12 +1,21 @@
 """Periodic real-time loop: monotonic deadlines, sleep-then-spin, skip-ahead on overrun.
 
 Tick ``k`` is due at ``t0 + k * period`` on ``time.perf_counter_ns`` (CLOCK_MONOTONIC on
-Linux). The loop sleeps until ``spin_s`` before a deadline and busy-waits the rest, which
-removes most of the sleep's wake-up latency. The default margin is 200 µs or a fifth of the
-period, whichever is less (50 µs at 4 kHz): with 200 µs at 4 kHz a tick of 50 µs leaves
-less than the margin, the loop never sleeps and busy-waits its core to the full, which on a
-two-core machine shared by OP, TOP and relay starves the relay (under SCHED_FIFO
-entirely). If a deadline has passed by more
+Linux). The loop sleeps until a margin before a deadline and busy-waits the rest, which
+removes most of the sleep's wake-up latency. A fixed ``spin_s`` sets the margin; by default
+it adapts to the measured sleep overshoot (:class:`SpinMargin`): the 90th percentile of how
+late the sleeps woke up, plus 10 µs, between 0 and a bound of 200 µs or 0.4 of the period,
+whichever is less (100 µs at 4 kHz), starting at 200 µs or a fifth of the period (50 µs at
+4 kHz). While it runs, the loop sets its thread's timer slack to 1 µs
+(:func:`set_timer_slack`; the kernel's default of 50 µs lets every sleep overrun by that
+much). A sleep on a shared or virtual machine still overshoots by tens of µs (for a 150 µs
+sleep on the two-core benchmark machine p50 42 / p90 57 µs; 92 / 108 µs with the default
+slack), so a fixed 50 µs margin woke the loop after its deadline and every overshoot past
+half a period was a missed tick, while a margin larger than the overshoot busy-waits only
+the difference. The bound keeps the loop sleeping most of each period: with a margin of
+200 µs at 4 kHz a tick of 50 µs leaves less than the margin, the loop never sleeps and
+busy-waits its core to the full, which on a two-core machine shared by OP, TOP and relay
+starves the relay (under SCHED_FIFO entirely). If a deadline has passed by more
 than ``late_tolerance`` (half a period) when the loop gets to it, the loop skips to the
 next deadline still in the future and counts the skipped ticks as missed: it never runs
 a burst of ticks to catch up. The callback receives the nominal time of its deadline
@@ -33,6 +42,7 @@ from __future__ import annotations
 
 import gc
 import os
+import sys
 import threading
 import time
 import warnings
@@ -80,6 +90,33 @@ def try_realtime(priority: int = 50) -> tuple[int, int] | None:
     return prev
 
 
+PR_SET_TIMERSLACK, PR_GET_TIMERSLACK = 29, 30  # prctl(2) options (Linux)
+TIMER_SLACK_NS = 1000  # [ns] the loop thread's timer slack while it runs (the kernel's default is 50 µs)
+
+
+def set_timer_slack(slack_ns: int) -> int | None:
+    """Set the calling thread's timer slack [ns] (Linux ``prctl(PR_SET_TIMERSLACK)``); returns
+    the previous one, or None where it is not available (then nothing changed).
+
+    The kernel may let a sleep overrun by the timer slack (50 µs by default) to batch
+    wake-ups; a 4 kHz loop sleeps 4,000 times a second and each overrun either busy-waits
+    the margin or lands after the deadline. Measured for a 150 µs sleep on the benchmark
+    machine: overshoot p50 92 / p90 108 µs with the default, 42 / 57 µs with 1 µs.
+    """
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        prev = libc.prctl(PR_GET_TIMERSLACK, 0, 0, 0, 0)
+        if prev < 0 or libc.prctl(PR_SET_TIMERSLACK, int(slack_ns), 0, 0, 0) != 0:
+            return None
+    except (OSError, AttributeError):
+        return None
+    return int(prev)
+
+
 def restore_scheduler(prev: tuple[int, int]) -> None:
     """Put the calling thread back to a (policy, priority) returned by :func:`try_realtime`."""
     try:
@@ -112,6 +149,7 @@ class LoopStats:
     gap_max_ms: float = float("nan")  # longest time between two callbacks that ran [ms]: the worst stall
     interval_min_us: float = float("nan")  # shortest time between two callback starts [us]
     burst_max: int = 0  # longest run of consecutive callbacks started < half a period apart: no burst after a stall
+    spin_us: float = float("nan")  # the busy-wait margin at the end [us] (fixed, or adapted to the sleep overshoot)
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -133,11 +171,56 @@ def _pct(a: np.ndarray, q: float) -> float:
     return float(np.percentile(a, q)) if a.size else float("nan")
 
 
+class SpinMargin:
+    """The busy-wait margin [ns] before a deadline, adapted to how late the sleeps wake up.
+
+    :meth:`update` takes one sleep's overshoot [ns] (wake-up time - requested wake-up time)
+    and returns the new margin: a running estimate of the overshoot's ``quantile`` (a
+    step-wise quantile tracker: up by ``step_ns * quantile / (1 - quantile)`` when a sample
+    lies above it, down by ``step_ns`` otherwise, so it settles where that fraction of the
+    samples lies below) plus ``guard_ns``, within 0..``max_ns``. O(1) per tick, no history.
+    """
+
+    __slots__ = ("q_ns", "max_ns", "guard_ns", "up_ns", "down_ns")
+
+    def __init__(self, initial_ns: int, max_ns: int, *, guard_ns: int = 10_000, quantile: float = 0.9,
+                 step_ns: float = 500.0) -> None:
+        if not 0.5 <= quantile < 1.0:
+            raise ValueError(f"quantile={quantile} not in 0.5..1")
+        if not (max_ns >= 0 and 0 <= initial_ns <= max_ns and guard_ns >= 0 and step_ns > 0):
+            raise ValueError(f"margin bounds initial {initial_ns} max {max_ns} guard {guard_ns} step {step_ns} ns invalid")
+        self.max_ns = int(max_ns)
+        self.guard_ns = int(guard_ns)
+        self.q_ns = float(max(0, initial_ns - guard_ns))
+        self.down_ns = float(step_ns)
+        self.up_ns = float(step_ns) * quantile / (1.0 - quantile)
+
+    @property
+    def margin_ns(self) -> int:
+        return min(self.max_ns, int(self.q_ns) + self.guard_ns)
+
+    def update(self, overshoot_ns: int) -> int:
+        """Account for one sleep that woke ``overshoot_ns`` [ns] late; returns the margin [ns]."""
+        q = self.q_ns
+        if overshoot_ns > q:
+            q += self.up_ns
+            if q > self.max_ns:
+                q = float(self.max_ns)  # beyond the bound it could only grow: no faster return
+        else:
+            q -= self.down_ns
+            if q < 0.0:
+                q = 0.0
+        self.q_ns = q
+        m = int(q) + self.guard_ns
+        return m if m < self.max_ns else self.max_ns
+
+
 class RtLoop:
     """Periodic loop calling ``tick(t_s, tick_index)`` at ``rate_hz`` (1 kHz default; 4 kHz: ``RATE_4KHZ``).
 
-    The callback returns False to stop (None or True continue). ``spin_s`` [s] is the
-    busy-wait margin before each deadline (None: min(200 µs, period / 5)); ``late_tolerance`` (fraction of a period) how
+    The callback returns False to stop (None or True continue). ``spin_s`` [s] is a fixed
+    busy-wait margin before each deadline (None: adapted to the sleep overshoot, see the
+    module docstring; :attr:`spin_us` the margin now); ``late_tolerance`` (fraction of a period) how
     late a deadline may be run before it is skipped; ``stats_window`` the number of recent
     ticks kept for percentiles; ``disable_gc`` turns the cyclic garbage collector off while
     running (it is the main source of multi-millisecond pauses in Python).
@@ -157,10 +240,12 @@ class RtLoop:
     ) -> None:
         if not (np.isfinite(rate_hz) and 1.0 <= rate_hz <= 20000.0):
             raise ValueError(f"rate_hz={rate_hz} not in 1..20000 Hz")
+        self.adaptive = spin_s is None
         if spin_s is None:
             spin_s = min(200e-6, 0.2 / rate_hz)  # rate_hz was checked above
         if not 0.0 <= spin_s <= 0.1:
             raise ValueError(f"spin_s={spin_s} not in 0..0.1 s")
+        self.max_spin_ns = int(min(200e-6, 0.4 / rate_hz) * 1e9) if self.adaptive else int(spin_s * 1e9)
         if not 0.0 <= late_tolerance < 1.0:
             raise ValueError(f"late_tolerance={late_tolerance} not in 0..1 (fraction of a period)")
         if stats_window < 16:
@@ -191,6 +276,8 @@ class RtLoop:
         self._min_interval = 1 << 62
         self._burst = 0
         self._burst_max = 0
+        self._margin = SpinMargin(self.spin_ns, self.max_spin_ns) if self.adaptive else None
+        self._spin_now_ns = self.spin_ns
         self._njit = 0
         self._elapsed_ns = 0
         self._rt_granted = False
@@ -198,6 +285,11 @@ class RtLoop:
     def stop(self) -> None:
         """Ask the loop to stop after the current tick (thread-safe)."""
         self._stop.set()
+
+    @property
+    def spin_us(self) -> float:
+        """The busy-wait margin [µs] in use now (fixed, or adapted so far)."""
+        return self._spin_now_ns * 1e-3
 
     @property
     def max_jitter_us(self) -> float:
@@ -214,6 +306,7 @@ class RtLoop:
         self._stop.clear()
         prev_sched = try_realtime(self.priority) if self.realtime else None
         self._rt_granted = prev_sched is not None
+        prev_slack = set_timer_slack(TIMER_SLACK_NS)
         gc_was = gc.isenabled()
         if self.disable_gc:
             gc.disable()
@@ -221,6 +314,7 @@ class RtLoop:
         sleep = time.sleep
         period = self.period_ns
         spin = self.spin_ns
+        margin = self._margin
         late = self.late_ns
         half_period = period // 2
         n = self._n
@@ -246,7 +340,10 @@ class RtLoop:
                 remaining = deadline - now
                 if remaining > spin:
                     sleep((remaining - spin) * 1e-9)
-                    if clock() - deadline > late:
+                    woke = clock()
+                    if margin is not None:
+                        spin = self._spin_now_ns = margin.update(woke - (deadline - spin))
+                    if woke - deadline > late:
                         continue  # overslept past the tolerance: re-evaluate (skips ahead)
                 while clock() < deadline:
                     pass
@@ -293,6 +390,8 @@ class RtLoop:
                 if max_ticks is not None and self.ticks >= max_ticks:
                     break
         finally:
+            if prev_slack is not None:
+                set_timer_slack(prev_slack)
             if self.disable_gc and gc_was:
                 gc.enable()
             if prev_sched is not None:
@@ -327,6 +426,7 @@ class RtLoop:
             gap_max_ms=self._max_gap * 1e-6 if mj else float("nan"),
             interval_min_us=self._min_interval * 1e-3 if mj else float("nan"),
             burst_max=self._burst_max,
+            spin_us=self.spin_us,
         )
 
 

@@ -92,6 +92,13 @@ def test_trailing_zero_fields_are_not_sent():
     payload = P.encode_rows(row)
     assert len(payload) == 1 + 2 + 2 * 8  # only seq and t_send
     assert np.array_equal(P.decode_rows(payload)[0], row)
+    # a kept field whose high-order bytes are zero (a subnormal) is sent whole; -0.0 is kept
+    for j, v in ((9, 1e-310), (9, 5e-324), (12, -0.0), (15, 2.0)):
+        r = row.copy()
+        r[j] = v
+        payload = P.encode_rows(r)
+        assert len(payload) == 1 + 2 + j * 8, (j, v)
+        assert np.array_equal(P.decode_rows(payload)[0].view(np.uint64), r.view(np.uint64))
 
 
 def test_split_rows_respects_limits_and_keeps_order():

@@ -741,7 +741,8 @@ def _as_rows(rows: np.ndarray) -> np.ndarray:
 
 
 _F64 = [struct.Struct(f"<{n}d") for n in range(MSG_LEN)]  # n little-endian float64
-_ROW_PACK = [struct.Struct(f"<BB{n}d").pack for n in range(MSG_LEN)]  # row head + n float64 in one call
+_FIELDS_PACK = struct.Struct(f"<{MSG_LEN - 1}d").pack  # a row's fields 1..MSG_LEN-1
+_ROW_HEAD_PACK = ROW_HEAD.pack
 _COUNT = [bytes((n,)) for n in range(MAX_ROWS + 1)]  # the DATA payload's row-count byte
 
 
@@ -756,11 +757,13 @@ def _encode_row(vals: list[float], i: int) -> bytes:
     seq = vals[F_SEQ]
     if seq < 0 or seq != int(seq) or seq >= 2**53:
         raise ValueError(f"row {i} sequence number {seq} is not an integer in 0..2^53")
-    last = MSG_LEN - 1  # drop trailing fields that are exactly +0.0 (bit pattern zero)
-    while last > F_T_SEND and vals[last] == 0.0 and math.copysign(1.0, vals[last]) > 0:
-        last -= 1
-    n = last  # fields 1..last
-    return _ROW_PACK[n](int(t), n, *vals[1 : 1 + n])
+    # Trailing fields that are exactly +0.0 are dropped. +0.0 is the all-zero bit pattern, so
+    # they are the trailing zero bytes of the packed fields, rounded up to whole fields (a
+    # non-zero field keeps all its bytes); -0.0 has its sign bit set and is kept. One C call
+    # instead of a Python loop over (typically six) fields.
+    packed = _FIELDS_PACK(*vals[1:])
+    n = max(F_T_SEND, (len(packed.rstrip(b"\0")) + 7) >> 3)  # fields 1..n; seq and t_send always
+    return _ROW_HEAD_PACK(int(t), n) + packed[: 8 * n]
 
 
 def encode_rows(rows: np.ndarray) -> bytes:

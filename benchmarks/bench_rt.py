@@ -337,6 +337,10 @@ def bench_processes(seconds: float, rate_hz: float) -> None:
             raise SystemExit("the OP wrote no result")
         res = json.loads((d / "op.json").read_text())
         top_stats = read_mcap(d / "top.mcap", ["/rt/stats"]).get("/rt/stats", [{}])[-1]
+        if not res["runtime"]["valid"] or "ticks" not in top_stats:  # say why: the stations' own lines
+            print(f"invalid trial: {res['runtime'].get('invalid_reason')}; TOP exit status {procs[0].returncode}")
+            for name in ("top", "relay", "op"):
+                print(f"--- {name}:\n" + (d / f"{name}.err").read_text(errors="replace")[-3000:])
         op_log = res["runtime"].get("log", {})
         print(f"OP + TOP + relay processes at {rate_hz:g} Hz, trial {seconds:g} s (valid {res['runtime']['valid']}, "
               f"phase {res['runtime']['phase']}; OP log dropped {op_log.get('dropped', 'n/a')})")

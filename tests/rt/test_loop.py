@@ -196,9 +196,9 @@ def test_spin_margin_stays_within_its_bounds():
 
 def test_default_margin_adapts_and_a_fixed_one_does_not():
     lp = L.RtLoop(lambda t, k: None, 4000.0)
-    assert lp.adaptive and lp.max_spin_ns == 100_000 and lp.spin_us == pytest.approx(50.0)
+    assert lp.adaptive and lp.max_spin_ns == 50_000 and lp.spin_us == pytest.approx(50.0)
     st = lp.run(0.3)
-    assert 10.0 <= st.spin_us <= 100.0  # adapted within its bounds (guard .. 0.4 period)
+    assert 10.0 <= st.spin_us <= 50.0  # adapted within its bounds (guard .. a fifth of the period)
     fixed = L.RtLoop(lambda t, k: None, 4000.0, spin_s=30e-6)
     assert not fixed.adaptive and fixed.run(0.05).spin_us == pytest.approx(30.0)
     assert L.RtLoop(lambda t, k: None, 1000.0).max_spin_ns == 200_000  # 1 kHz: the 200 µs bound

@@ -4,15 +4,17 @@ Tick ``k`` is due at ``t0 + k * period`` on ``time.perf_counter_ns`` (CLOCK_MONO
 Linux). The loop sleeps until a margin before a deadline and busy-waits the rest, which
 removes most of the sleep's wake-up latency. A fixed ``spin_s`` sets the margin; by default
 it adapts to the measured sleep overshoot (:class:`SpinMargin`): the 90th percentile of how
-late the sleeps woke up, plus 10 µs, between 0 and a bound of 200 µs or 0.4 of the period,
-whichever is less (100 µs at 4 kHz), starting at 200 µs or a fifth of the period (50 µs at
-4 kHz). While it runs, the loop sets its thread's timer slack to 1 µs
+late the sleeps woke up, plus 10 µs, between 0 and a bound of 200 µs or a fifth of the
+period, whichever is less (50 µs at 4 kHz), where it starts. A bound of 0.4 period (100 µs
+at 4 kHz) missed fewer ticks of a lone loop, but in the three-process run under SCHED_FIFO
+the longer busy-waits starved the log writers (messages dropped, the final statistics
+record lost) and tripped the kernel's real-time throttling (stalls of 50 ms). While it runs, the loop sets its thread's timer slack to 1 µs
 (:func:`set_timer_slack`; the kernel's default of 50 µs lets every sleep overrun by that
 much). A sleep on a shared or virtual machine still overshoots by tens of µs (for a 150 µs
 sleep on the two-core benchmark machine p50 42 / p90 57 µs; 92 / 108 µs with the default
-slack), so a fixed 50 µs margin woke the loop after its deadline and every overshoot past
-half a period was a missed tick, while a margin larger than the overshoot busy-waits only
-the difference. The bound keeps the loop sleeping most of each period: with a margin of
+slack), so with the default slack a 50 µs margin woke the loop after its deadline and every
+overshoot past half a period was a missed tick; on a quiet machine the adapted margin
+busy-waits less than the bound. The bound keeps the loop sleeping most of each period: with a margin of
 200 µs at 4 kHz a tick of 50 µs leaves less than the margin, the loop never sleeps and
 busy-waits its core to the full, which on a two-core machine shared by OP, TOP and relay
 starves the relay (under SCHED_FIFO entirely). If a deadline has passed by more
@@ -245,7 +247,9 @@ class RtLoop:
             spin_s = min(200e-6, 0.2 / rate_hz)  # rate_hz was checked above
         if not 0.0 <= spin_s <= 0.1:
             raise ValueError(f"spin_s={spin_s} not in 0..0.1 s")
-        self.max_spin_ns = int(min(200e-6, 0.4 / rate_hz) * 1e9) if self.adaptive else int(spin_s * 1e9)
+        # adaptive: never above the fixed default (a longer busy-wait under SCHED_FIFO on a shared
+        # two-core machine starves the log writers and trips the kernel's RT throttling: 50 ms stalls)
+        self.max_spin_ns = int(spin_s * 1e9)
         if not 0.0 <= late_tolerance < 1.0:
             raise ValueError(f"late_tolerance={late_tolerance} not in 0..1 (fraction of a period)")
         if stats_window < 16:

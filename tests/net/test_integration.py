@@ -29,7 +29,7 @@ def free_port() -> int:
 
 @pytest.mark.slow
 def test_links_through_impaired_relay_process():
-    cfg = LinkConfig("mdt", shift_limit_m=0.03, max_force_n=8.0)
+    cfg = LinkConfig(rate_hz=1000.0)  # both ends at the rate the loop below runs
     top_ep = UdpEndpoint(f"{LOOPBACK}:0", KEY, "top")
     port = free_port()
     code = (

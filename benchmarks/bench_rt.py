@@ -337,6 +337,10 @@ def bench_processes(seconds: float, rate_hz: float) -> None:
             raise SystemExit("the OP wrote no result")
         res = json.loads((d / "op.json").read_text())
         top_stats = read_mcap(d / "top.mcap", ["/rt/stats"]).get("/rt/stats", [{}])[-1]
+        if not res["runtime"]["valid"] or "ticks" not in top_stats:  # say why: the stations' own lines
+            print(f"invalid trial: {res['runtime'].get('invalid_reason')}; TOP exit status {procs[0].returncode}")
+            for name in ("top", "relay", "op"):
+                print(f"--- {name}:\n" + (d / f"{name}.err").read_text(errors="replace")[-3000:])
         op_log = res["runtime"].get("log", {})
         print(f"OP + TOP + relay processes at {rate_hz:g} Hz, trial {seconds:g} s (valid {res['runtime']['valid']}, "
               f"phase {res['runtime']['phase']}; OP log dropped {op_log.get('dropped', 'n/a')})")
@@ -349,7 +353,8 @@ def bench_processes(seconds: float, rate_hz: float) -> None:
                   f"step cost p50 {st['cost_p50_us']:.1f} p99 {st['cost_p99_us']:.1f} us, lateness p99 "
                   f"{st['lateness_p99_us']:.1f} us, longest gap {st.get('gap_max_ms', float('nan')):.2f} ms, "
                   f"shortest interval {st.get('interval_min_us', float('nan')):.1f} us (period {1e6 / rate_hz:.0f} us), "
-                  f"longest burst {st.get('burst_max', 'n/a')}")
+                  f"longest burst {st.get('burst_max', 'n/a')}, busy-wait margin at the end "
+                  f"{st.get('spin_us', float('nan')):.1f} us")
         # what the processes took of the machine while the trial ran (a 2-core machine has 200 %)
         print("  CPU [% of one core]: " + ", ".join(f"{n} {100.0 * v:.1f}" for n, v in sorted(shares.items()))
               + f"; sum {100.0 * sum(shares.values()):.1f} of {100 * (os.cpu_count() or 1)}")

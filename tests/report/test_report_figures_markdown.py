@@ -1,5 +1,6 @@
 from __future__ import annotations
 
+import multiprocessing
 import re
 from pathlib import Path
 
@@ -9,6 +10,7 @@ from synthetic_trial import synthetic_trial
 
 from mdteleop.experiments.protocols import experiment_a_conditions, experiment_b_conditions
 from mdteleop.experiments.sweep import run_sweep
+from mdteleop.report import markdown
 from mdteleop.report.figures import (
     figure_compromise,
     figure_experiment_a,
@@ -126,3 +128,37 @@ def test_markdown_table_escapes_and_checks_width():
     assert table.splitlines() == ["| a | b |", "| --- | --- |", "| x\\|y | line break |"]
     with pytest.raises(ValueError, match="has 1 cells, expected 2"):
         markdown_table(["a", "b"], [["only"]])
+
+
+def _written(root: Path) -> dict[str, bytes]:
+    return {p.relative_to(root).as_posix(): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+@pytest.mark.skipif(markdown._usable_cores() < 2 or "fork" not in multiprocessing.get_all_start_methods(),
+                    reason="figures are drawn on forked workers only with fork and two cores")
+def test_figures_drawn_on_workers_equal_those_drawn_here(trials, tmp_path, monkeypatch):
+    df_a, df_b = trials
+    forked = markdown._Figures(tmp_path / "probe")
+    assert forked._pool is not None  # this run really draws on workers
+    forked.close()
+    write_report(tmp_path / "forked", df_a, df_b)
+    monkeypatch.setattr(markdown, "FIGURE_WORKERS", 1)
+    serial = markdown._Figures(tmp_path / "probe")
+    assert serial._pool is None
+    write_report(tmp_path / "here", df_a, df_b)
+    forked_files, here_files = _written(tmp_path / "forked"), _written(tmp_path / "here")
+    assert sorted(forked_files) == sorted(here_files)
+    assert {"figures/experiment_a.png", "figures/compromise.svg", "figures/experiment_b.png"} <= set(forked_files)
+    assert forked_files == here_files
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_figure_error_is_raised_here_and_no_report_is_written(trials, tmp_path, monkeypatch, workers):
+    df_a, df_b = trials
+    monkeypatch.setattr(markdown, "FIGURE_WORKERS", workers)
+    (tmp_path / "figures").write_text("a file where the figures go")
+    with pytest.raises(FileExistsError) as info:
+        write_report(tmp_path, df_a, df_b)
+    assert str(tmp_path / "figures") in str(info.value)
+    assert not (tmp_path / "report.md").exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["figures"]

@@ -49,6 +49,7 @@ __all__ = [
     "figure_compromise",
     "figure_experiment_a",
     "figure_experiment_b",
+    "figure_paths",
     "figure_stem",
     "format_p",
 ]
@@ -83,11 +84,16 @@ def format_p(p: float) -> str:
     return "p < 0.001" if p < 0.001 else f"p = {p:.3f}"
 
 
-def _save(fig: Figure, out_dir, stem: str) -> list[Path]:
+def figure_paths(out_dir, stem: str) -> list[Path]:
+    """The files a figure function writes for ``stem`` in ``out_dir``: PNG, then SVG."""
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    return [out / f"{stem}.png", out / f"{stem}.svg"]
+
+
+def _save(fig: Figure, out_dir, stem: str) -> list[Path]:
+    Path(out_dir).mkdir(parents=True, exist_ok=True)
     FigureCanvasAgg(fig)
-    png, svg = out / f"{stem}.png", out / f"{stem}.svg"
+    png, svg = figure_paths(out_dir, stem)
     fig.savefig(png, dpi=150)
     # the SVG keeps the layout the PNG's draw computed: the constrained layout is solved once
     fig.set_layout_engine("none")

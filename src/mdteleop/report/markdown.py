@@ -8,7 +8,9 @@ directory can be moved or published as is. Quantities are shown in the units peo
 
 from __future__ import annotations
 
+import concurrent.futures as cf
 import math
+import multiprocessing
 import os
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -56,6 +58,7 @@ from .figures import (
     figure_compromise,
     figure_experiment_a,
     figure_experiment_b,
+    figure_paths,
     figure_stem,
     format_p,
 )
@@ -157,10 +160,64 @@ def _ms(delay_s: float) -> str:
     return f"{delay_s * 1e3:g}"
 
 
+FIGURE_WORKERS = 2
+"""Processes that draw a report's figures (at most one per usable core)."""
+
+
+def _usable_cores() -> int:
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not on every platform
+        return max(1, os.cpu_count() or 1)
+
+
+class _Figures:
+    """Draws the report's figures in ``directory`` on forked processes while this one
+    builds the tables.
+
+    Drawing and saving the figures (PNG and SVG) is most of a report's time and needs
+    nothing the tables compute, so with two or more cores it runs on up to
+    :data:`FIGURE_WORKERS` processes forked from this one: their imports and data are
+    inherited, nothing is loaded twice. :meth:`draw` returns the paths the figure will
+    have at once; :meth:`wait` returns when every figure is written and raises the first
+    error of a figure here, the same exception it would raise in this process, so the
+    report is written only after all its figures. Without ``fork`` (Windows, macOS'
+    default) or with one core the figures are drawn here, in order.
+    """
+
+    def __init__(self, directory: Path) -> None:
+        self.directory = directory
+        workers = min(FIGURE_WORKERS, _usable_cores())
+        self._pool = None
+        if workers > 1 and "fork" in multiprocessing.get_all_start_methods():
+            self._pool = cf.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("fork"))
+        self._pending: list[cf.Future] = []
+
+    def draw(self, function, frame: pd.DataFrame, stem: str, **kwargs: Any) -> list[Path]:
+        """``function(frame, directory, stem=stem, **kwargs)`` here or on a worker; its paths."""
+        if self._pool is None:
+            return function(frame, self.directory, stem=stem, **kwargs)
+        self._pending.append(self._pool.submit(function, frame, self.directory, stem=stem, **kwargs))
+        return figure_paths(self.directory, stem)
+
+    def wait(self) -> None:
+        try:
+            for future in self._pending:
+                future.result()
+        finally:
+            self.close()
+
+    def close(self) -> None:
+        """Stop the workers (figures not yet started are dropped)."""
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
+
+
 # --------------------------------------------------------------------------- sections
 
 
-def _section_a(df_a: pd.DataFrame, out: Path, figures: Path, method: str = "mdt") -> list[str]:
+def _section_a(df_a: pd.DataFrame, out: Path, figures: _Figures, method: str = "mdt") -> list[str]:
     """Experiment A for MMT (limit 0) and one MDT method (rows of the other one left out)."""
     label = METHOD_LABELS[method]
     df_a = pair_rows(df_a, method)
@@ -169,7 +226,7 @@ def _section_a(df_a: pd.DataFrame, out: Path, figures: Path, method: str = "mdt"
     n_reps = df_a["repetition"].nunique() if "repetition" in df_a else "n/a"
     lines += [f"{len(df_a)} trials, {n_reps} repetitions (simulated subjects); MMT and "
               f"{METHOD_TITLES[method]}.", ""]
-    lines += [_figure(figure_experiment_a(df_a, figures, figure_stem(FIGURE_A, method), method), out,
+    lines += [_figure(figures.draw(figure_experiment_a, df_a, figure_stem(FIGURE_A, method), method=method), out,
                       f"Experiment A, objective counterpart of Fig. 6 ({label})"), ""]
     summary = group_summary(df_a, EXPERIMENT_A_METRICS,
                             by=("delay_s", "velocity_m_per_s", "limit_m"))
@@ -221,7 +278,7 @@ def _compromise_cells(table: pd.DataFrame, delay: float, names: Sequence[str]) -
             for n in names]
 
 
-def _section_compromise(df_a: pd.DataFrame, out: Path, figures: Path, method: str = "mdt") -> list[str]:
+def _section_compromise(df_a: pd.DataFrame, out: Path, figures: _Figures, method: str = "mdt") -> list[str]:
     label = METHOD_LABELS[method]
     lines = [f"### Compromise: predicted best shift limit vs. the paper ({label})", "",
              "Per trial, cost = w_async · max(0, |asynchrony| − θ)/θ + w_dist · |shift at "
@@ -244,8 +301,8 @@ def _section_compromise(df_a: pd.DataFrame, out: Path, figures: Path, method: st
               markdown_table(["name", "value", "unit", "source"],
                              [[r["name"], f"{r['value']:g}", r["unit"], r["source"]]
                               for _, r in params.iterrows()]), ""]
-    lines += [_figure(figure_compromise(df_a, figures, DEFAULT_COST_MODEL,
-                                        figure_stem(FIGURE_COMPROMISE, method), method),
+    lines += [_figure(figures.draw(figure_compromise, df_a, figure_stem(FIGURE_COMPROMISE, method),
+                                   model=DEFAULT_COST_MODEL, method=method),
                       out, f"Experiment A, perceptual cost vs shift limit ({label})"), ""]
     return lines
 
@@ -352,7 +409,7 @@ def _proxy_lines(df_b: pd.DataFrame, method: str, title: str) -> list[str]:
                             "sessions", "p (proxy)"], pref_rows), ""]
 
 
-def _section_b(df_b: pd.DataFrame, out: Path, figures: Path, method: str = "mdt") -> list[str]:
+def _section_b(df_b: pd.DataFrame, out: Path, figures: _Figures, method: str = "mdt") -> list[str]:
     """Experiment B for MMT and one MDT method (rows of the other one left out)."""
     label = METHOD_LABELS[method]
     methods = ("mmt", method)
@@ -362,7 +419,8 @@ def _section_b(df_b: pd.DataFrame, out: Path, figures: Path, method: str = "mdt"
     n_subjects = df_b["subject"].nunique() if "subject" in df_b else "n/a"
     lines += [f"{len(df_b)} rounds, {n_subjects} simulated subjects.", ""]
     statistics = experiment_b_statistics(df_b, methods=methods)
-    lines += [_figure(figure_experiment_b(df_b, figures, statistics, figure_stem(FIGURE_B, method), method),
+    lines += [_figure(figures.draw(figure_experiment_b, df_b, figure_stem(FIGURE_B, method),
+                                   statistics=statistics, method=method),
                       out, f"Experiment B, counterpart of Table 3 ({label})"), ""]
     lines += _table3_lines(df_b, methods, "### Task performance: simulation (paper's Table 3 in "
                                           "parentheses)" + ("" if method == "mdt" else f", {label}"))
@@ -421,7 +479,7 @@ def _section_findings(df_a: pd.DataFrame | None, df_b: pd.DataFrame | None,
 
 
 def _section_extension(df_a: pd.DataFrame | None, df_b: pd.DataFrame | None, out: Path,
-                       figures: Path) -> list[str]:
+                       figures: _Figures) -> list[str]:
     """What mdteleop's extension MDT-DT changes against the paper's MDT, same statistics."""
     ext, paper = "mdt-dt", "mdt"
     le, lp = METHOD_LABELS[ext], METHOD_LABELS[paper]
@@ -458,10 +516,10 @@ def _section_extension(df_a: pd.DataFrame | None, df_b: pd.DataFrame | None, out
             lines += [_AT_LARGEST, ""]
         ext_a = pair_rows(df_a, ext)
         lines += [f"{le}: " + _cost_curves_lines(ext_a)[0], *_cost_curves_lines(ext_a)[1:]]
-        lines += [_figure(figure_experiment_a(ext_a, figures, figure_stem(FIGURE_A, ext), ext), out,
+        lines += [_figure(figures.draw(figure_experiment_a, ext_a, figure_stem(FIGURE_A, ext), method=ext), out,
                           f"Experiment A, objective counterpart of Fig. 6 ({le})"), "",
-                  _figure(figure_compromise(ext_a, figures, DEFAULT_COST_MODEL,
-                                            figure_stem(FIGURE_COMPROMISE, ext), ext),
+                  _figure(figures.draw(figure_compromise, ext_a, figure_stem(FIGURE_COMPROMISE, ext),
+                                       model=DEFAULT_COST_MODEL, method=ext),
                           out, f"Experiment A, perceptual cost vs shift limit ({le})"), ""]
     if df_b is not None:
         lines += _table3_lines(df_b, METHOD_ORDER,
@@ -471,7 +529,7 @@ def _section_extension(df_a: pd.DataFrame | None, df_b: pd.DataFrame | None, out
         lines += _statistics_lines(experiment_b_statistics(df_b, methods=(paper, ext)), (paper, ext),
                                    f"### Experiment B statistics: {lp} vs {le} (what the extension changes)")
         ext_b = pair_rows(df_b, ext)
-        lines += [_figure(figure_experiment_b(ext_b, figures, None, figure_stem(FIGURE_B, ext), ext),
+        lines += [_figure(figures.draw(figure_experiment_b, ext_b, figure_stem(FIGURE_B, ext), method=ext),
                           out, f"Experiment B, counterpart of Table 3 ({le})"), ""]
         lines += _proxy_lines(ext_b, ext, f"### Experiment B: preference PROXY, MMT vs {le}")
     lines += [f"### The paper's claims with {le} in place of {lp}", "",
@@ -535,7 +593,6 @@ def write_report(
         raise ValueError(f"assumptions must be a list of str, got {assumptions!r:.80}")
     params_rows = None if params_table is None else _params_rows(params_table)
     out = Path(out_dir)
-    figures = out / FIGURES_DIR
     out.mkdir(parents=True, exist_ok=True)
     if settings is not None and not isinstance(settings, Mapping):
         raise ValueError(f"settings must be a dict, got {type(settings).__name__}")
@@ -548,14 +605,19 @@ def write_report(
                   ""]
     present = [m for f in (df_a, df_b) if f is not None for m in mdt_methods(f)]
     main = "mdt" if "mdt" in present or not present else present[0]
-    if df_a is not None:
-        lines += _section_a(df_a, out, figures, main)
-    if df_b is not None:
-        lines += _section_b(df_b, out, figures, main)
-    if with_findings:
-        lines += _section_findings(df_a, df_b, main)
-    if main == "mdt" and "mdt-dt" in present:
-        lines += _section_extension(df_a, df_b, out, figures)
+    figures = _Figures(out / FIGURES_DIR)
+    try:
+        if df_a is not None:
+            lines += _section_a(df_a, out, figures, main)
+        if df_b is not None:
+            lines += _section_b(df_b, out, figures, main)
+        if with_findings:
+            lines += _section_findings(df_a, df_b, main)
+        if main == "mdt" and "mdt-dt" in present:
+            lines += _section_extension(df_a, df_b, out, figures)
+        figures.wait()
+    finally:  # an error here: the figures still drawing are finished, the queued dropped
+        figures.close()
     lines += ["## Operator-model parameters", ""]
     if params_rows is None:
         lines += ["No parameter table was given.", ""]

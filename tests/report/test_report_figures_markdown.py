@@ -134,6 +134,10 @@ def _written(root: Path) -> dict[str, bytes]:
     return {p.relative_to(root).as_posix(): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
 
 
+def _svg_texts(svg: bytes) -> list[str]:
+    return sorted(re.findall(r">([^<>]+)</text>", svg.decode()))
+
+
 @pytest.mark.skipif(markdown._usable_cores() < 2 or "fork" not in multiprocessing.get_all_start_methods(),
                     reason="figures are drawn on forked workers only with fork and two cores")
 def test_figures_drawn_on_workers_equal_those_drawn_here(trials, tmp_path, monkeypatch):
@@ -149,7 +153,18 @@ def test_figures_drawn_on_workers_equal_those_drawn_here(trials, tmp_path, monke
     forked_files, here_files = _written(tmp_path / "forked"), _written(tmp_path / "here")
     assert sorted(forked_files) == sorted(here_files)
     assert {"figures/experiment_a.png", "figures/compromise.svg", "figures/experiment_b.png"} <= set(forked_files)
-    assert forked_files == here_files
+    for name, data in forked_files.items():
+        if name.endswith(".svg"):  # a worker lays the SVG out for itself, at its 72 dpi
+            assert _svg_texts(data) == _svg_texts(here_files[name]), name
+            assert len(_svg_texts(data)) >= 10
+        else:  # report.md and the PNGs
+            assert data == here_files[name], name
+    # a worker's SVG is the one this process draws when asked for the SVG alone
+    alone = figure_experiment_a(df_a, tmp_path / "alone", formats=("svg",))
+    assert [p.name for p in alone] == ["experiment_a.svg"]
+    assert alone[0].read_bytes() == forked_files["figures/experiment_a.svg"]
+    with pytest.raises(ValueError, match="formats must be some of"):
+        figure_experiment_a(df_a, tmp_path / "alone", formats=("pdf",))
 
 
 @pytest.mark.parametrize("workers", [1, 2])

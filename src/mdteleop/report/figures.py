@@ -12,7 +12,8 @@
 The figures use :class:`matplotlib.figure.Figure` with an explicit Agg canvas, so no
 global backend is changed. SVGs keep text as text and carry no date, so reruns of the
 same data give equal files.
-Each function returns the paths it wrote (PNG first, then SVG).
+Each function returns the paths it wrote (PNG first, then SVG); ``formats`` (default
+both) lets one process write the PNG while another writes the SVG of the same figure.
 """
 
 from __future__ import annotations
@@ -46,6 +47,7 @@ __all__ = [
     "FIGURE_B",
     "FIGURE_COMPROMISE",
     "FIGURE_STEMS",
+    "FORMATS",
     "figure_compromise",
     "figure_experiment_a",
     "figure_experiment_b",
@@ -84,22 +86,32 @@ def format_p(p: float) -> str:
     return "p < 0.001" if p < 0.001 else f"p = {p:.3f}"
 
 
-def figure_paths(out_dir, stem: str) -> list[Path]:
-    """The files a figure function writes for ``stem`` in ``out_dir``: PNG, then SVG."""
+FORMATS: tuple[str, ...] = ("png", "svg")
+"""The files every figure is saved as, in this order."""
+
+
+def figure_paths(out_dir, stem: str, formats: tuple[str, ...] = FORMATS) -> list[Path]:
+    """The files a figure function writes for ``stem`` in ``out_dir`` (PNG, then SVG)."""
+    unknown = [f for f in formats if f not in FORMATS]
+    if unknown or not formats:
+        raise ValueError(f"formats must be some of {FORMATS}, got {formats!r}")
     out = Path(out_dir)
-    return [out / f"{stem}.png", out / f"{stem}.svg"]
+    return [out / f"{stem}.{f}" for f in FORMATS if f in formats]
 
 
-def _save(fig: Figure, out_dir, stem: str) -> list[Path]:
+def _save(fig: Figure, out_dir, stem: str, formats: tuple[str, ...] = FORMATS) -> list[Path]:
+    paths = figure_paths(out_dir, stem, formats)
     Path(out_dir).mkdir(parents=True, exist_ok=True)
     FigureCanvasAgg(fig)
-    png, svg = figure_paths(out_dir, stem)
-    fig.savefig(png, dpi=150)
-    # the SVG keeps the layout the PNG's draw computed: the constrained layout is solved once
-    fig.set_layout_engine("none")
-    with rc_context({"svg.fonttype": "none", "svg.hashsalt": stem}):
-        fig.savefig(svg, metadata={"Date": None})
-    return [png, svg]
+    for path in paths:
+        if path.suffix == ".png":
+            fig.savefig(path, dpi=150)
+            # an SVG saved next keeps the layout this draw computed: it is solved once
+            fig.set_layout_engine("none")
+        else:
+            with rc_context({"svg.fonttype": "none", "svg.hashsalt": stem}):
+                fig.savefig(path, metadata={"Date": None})
+    return paths
 
 
 def _delay_label(delay_s: float) -> str:
@@ -107,7 +119,7 @@ def _delay_label(delay_s: float) -> str:
 
 
 def figure_experiment_a(df_a: pd.DataFrame, out_dir, stem: str = FIGURE_A,
-                        method: str = "mdt") -> list[Path]:
+                        method: str = "mdt", formats: tuple[str, ...] = FORMATS) -> list[Path]:
     """Fig.-6 counterpart from Experiment-A trials (columns of SPEC §6) of MMT and one MDT
     method (``method``; the other one's rows are left out); returns the paths."""
     if "method" in df_a.columns:
@@ -141,7 +153,7 @@ def figure_experiment_a(df_a: pd.DataFrame, out_dir, stem: str = FIGURE_A,
     axes[0][0].legend(title="target velocity", fontsize="small")
     fig.suptitle("Experiment A: objective counterparts of Fig. 6 (mean ± SD), "
                  f"MMT (limit 0) and {METHOD_TITLES[method]}")
-    return _save(fig, out_dir, stem)
+    return _save(fig, out_dir, stem, formats)
 
 
 def figure_compromise(
@@ -150,6 +162,7 @@ def figure_compromise(
     model: PerceptualCostModel = DEFAULT_COST_MODEL,
     stem: str = FIGURE_COMPROMISE,
     method: str = "mdt",
+    formats: tuple[str, ...] = FORMATS,
 ) -> list[Path]:
     """Mean perceptual cost vs. shift limit per delay, predicted and paper compromise
     marked, for MMT (limit 0) and one MDT method (``method``)."""
@@ -174,7 +187,7 @@ def figure_compromise(
     ax.set_title(f"Experiment A: compromise under the perceptual cost model, {METHOD_LABELS[method]}")
     ax.grid(alpha=0.3)
     ax.legend(fontsize="small")
-    return _save(fig, out_dir, stem)
+    return _save(fig, out_dir, stem, formats)
 
 
 _B_PANELS = (  # (table column, sd column, stats metric, title, y label)
@@ -193,6 +206,7 @@ def figure_experiment_b(
     statistics: pd.DataFrame | None = None,
     stem: str = FIGURE_B,
     method: str = "mdt",
+    formats: tuple[str, ...] = FORMATS,
 ) -> list[Path]:
     """Table-3 counterpart from Experiment-B trials of MMT and one MDT method
     (``method``); ``statistics`` defaults to
@@ -232,4 +246,4 @@ def figure_experiment_b(
         ax.grid(axis="y", alpha=0.3)
         ax.legend(fontsize="small")
     fig.suptitle(f"Experiment B: task performance, MMT vs {METHOD_TITLES[method]} (counterpart of Table 3)")
-    return _save(fig, out_dir, stem)
+    return _save(fig, out_dir, stem, formats)

@@ -55,6 +55,7 @@ from .figures import (
     FIGURE_A,
     FIGURE_B,
     FIGURE_COMPROMISE,
+    FORMATS,
     figure_compromise,
     figure_experiment_a,
     figure_experiment_b,
@@ -178,7 +179,9 @@ class _Figures:
     Drawing and saving the figures (PNG and SVG) is most of a report's time and needs
     nothing the tables compute, so with two or more cores it runs on up to
     :data:`FIGURE_WORKERS` processes forked from this one: their imports and data are
-    inherited, nothing is loaded twice. :meth:`draw` returns the paths the figure will
+    inherited, nothing is loaded twice. A figure's PNG and its SVG are two tasks, so the
+    largest figure is drawn on two cores (each builds and lays out the figure: cheaper
+    than the other file's draw). :meth:`draw` returns the paths the figure will
     have at once; :meth:`wait` returns when every figure is written and raises the first
     error of a figure here, the same exception it would raise in this process, so the
     report is written only after all its figures. Without ``fork`` (Windows, macOS'
@@ -197,7 +200,9 @@ class _Figures:
         """``function(frame, directory, stem=stem, **kwargs)`` here or on a worker; its paths."""
         if self._pool is None:
             return function(frame, self.directory, stem=stem, **kwargs)
-        self._pending.append(self._pool.submit(function, frame, self.directory, stem=stem, **kwargs))
+        for fmt in FORMATS:
+            self._pending.append(self._pool.submit(function, frame, self.directory, stem=stem,
+                                                   formats=(fmt,), **kwargs))
         return figure_paths(self.directory, stem)
 
     def wait(self) -> None:

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import re
+import subprocess
+import sys
 
 import numpy as np
 import pandas as pd
@@ -108,3 +110,22 @@ def test_findings_can_be_left_out(tmp_path):
     assert "What the simulation shows" not in text and "simulated PROXY" in text
     with pytest.raises(ValueError, match="settings must be a dict"):
         write_report(tmp_path, df_b=df_b, settings=[("a", "b")])
+
+
+_REPORT_A_ALONE = """
+import sys
+import pandas as pd
+from mdteleop.report.markdown import write_report
+write_report(sys.argv[2], df_a=pd.read_parquet(sys.argv[1]))
+print("scipy.stats imported" if "scipy.stats" in sys.modules else "no scipy.stats")
+"""
+
+
+def test_experiment_a_report_does_not_import_scipy_stats(df_a, tmp_path):
+    # scipy.stats takes about 0.5 s to import; only Experiment B's tests use it
+    df_a.to_parquet(tmp_path / "a.parquet")
+    done = subprocess.run([sys.executable, "-c", _REPORT_A_ALONE, str(tmp_path / "a.parquet"),
+                           str(tmp_path / "out")], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.split() == ["no", "scipy.stats"]
+    assert "## Experiment A" in (tmp_path / "out" / "report.md").read_text(encoding="utf-8")

@@ -27,13 +27,12 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
-from scipy import stats as sps
 
 from mdteleop.config import METHOD_LABELS
 
 from .compromise import DEFAULT_COST_MODEL, PerceptualCostModel, predict_compromise, trial_costs
 from .paper import PAPER_COMPROMISE_LIMITS_M, PAPER_TABLE2_PREFERENCE_PCT, PAPER_TABLE3, for_delay
-from .stats import experiment_b_statistics, pair_rows, task_performance
+from .stats import _scipy_stats, experiment_b_statistics, pair_rows, task_performance
 
 __all__ = [
     "ALPHA",
@@ -165,7 +164,7 @@ def preference_proxy(
                                     for c in ("mdt", "mmt", "tie"))
         n = wins_mdt + wins_mmt + ties
         untied = wins_mdt + wins_mmt
-        p = float(sps.binomtest(wins_mdt, untied, 0.5).pvalue) if untied else math.nan
+        p = float(_scipy_stats().binomtest(wins_mdt, untied, 0.5).pvalue) if untied else math.nan
         paper = for_delay(PAPER_TABLE2_PREFERENCE_PCT, delay) or {}
         rows.append({
             "delay_s": float(delay), "n_sessions": n,

@@ -30,7 +30,6 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 import pandas as pd
-from scipy import stats as sps
 
 from mdteleop.config import METHODS as ALL_METHODS
 
@@ -103,6 +102,14 @@ def _column(group: pd.DataFrame, column: str) -> np.ndarray:
     return _values(group[column]) if column in group else np.array([])
 
 
+def _scipy_stats():
+    """:mod:`scipy.stats`, imported on the first test: the import takes about 0.5 s and
+    group summaries, Table-3 rates and the whole Experiment-A report need none of it."""
+    from scipy import stats
+
+    return stats
+
+
 def two_sample_test(x, y, test: str = "ttest", *, equal_var: bool = True) -> dict:
     """Compare samples ``x`` and ``y`` (array-likes of numbers or bools).
 
@@ -121,6 +128,7 @@ def two_sample_test(x, y, test: str = "ttest", *, equal_var: bool = True) -> dic
     needed = 2 if test == "ttest" else 1
     if len(xs) < needed or len(ys) < needed:
         return out
+    sps = _scipy_stats()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         if test == "ttest":
@@ -159,6 +167,7 @@ def _rank_sum(xs: np.ndarray, ys: np.ndarray) -> _RankSum:
     overstates the variance and so the p-value, by orders of magnitude for binary data.
     All values tied: z = 0, p = 1.
     """
+    sps = _scipy_stats()
     n1, n2 = len(xs), len(ys)
     n = n1 + n2
     ranked = sps.rankdata(np.concatenate((xs, ys)))

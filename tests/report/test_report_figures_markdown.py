@@ -154,11 +154,9 @@ def test_figures_drawn_on_workers_equal_those_drawn_here(trials, tmp_path, monke
     assert sorted(forked_files) == sorted(here_files)
     assert {"figures/experiment_a.png", "figures/compromise.svg", "figures/experiment_b.png"} <= set(forked_files)
     for name, data in forked_files.items():
-        if name.endswith(".svg"):  # a worker lays the SVG out for itself, at its 72 dpi
-            assert _svg_texts(data) == _svg_texts(here_files[name]), name
-            assert len(_svg_texts(data)) >= 10
-        else:  # report.md and the PNGs
-            assert data == here_files[name], name
+        assert data == here_files[name], name
+        if name.endswith(".svg"):
+            assert len(_svg_texts(data)) >= 10, name
     # a worker's SVG is the one this process draws when asked for the SVG alone
     alone = figure_experiment_a(df_a, tmp_path / "alone", formats=("svg",))
     assert [p.name for p in alone] == ["experiment_a.svg"]
@@ -177,3 +175,54 @@ def test_figure_error_is_raised_here_and_no_report_is_written(trials, tmp_path, 
     assert str(tmp_path / "figures") in str(info.value)
     assert not (tmp_path / "report.md").exists()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["figures"]
+
+
+def _layout_texts(fig) -> list:
+    """The texts a layout places: the suptitle, and per axes its title, axis labels and
+    the tick labels drawn (those of ticks inside the view limits)."""
+    from matplotlib.text import Text
+
+    texts = [t for t in fig.findobj(Text) if t.get_text() and t.get_text() == fig.get_suptitle()]
+    for ax in fig.axes:
+        texts += [ax.title, ax.xaxis.label, ax.yaxis.label]
+        for axis in (ax.xaxis, ax.yaxis):
+            lo, hi = sorted(axis.get_view_interval())
+            span = hi - lo
+            texts += [tick.label1 for tick in axis.get_major_ticks()
+                      if lo - 1e-9 * span <= tick.get_loc() <= hi + 1e-9 * span]
+    return [t for t in texts if t.get_visible() and t.get_text().strip()]
+
+
+@pytest.mark.parametrize("which", ["a", "b", "compromise"])
+def test_fixed_layouts_keep_every_text_inside_and_apart(trials, tmp_path, monkeypatch, which):
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    from mdteleop.report import figures
+
+    df_a, df_b = trials
+    drawn = []
+    monkeypatch.setattr(figures, "_save", lambda fig, *args, **kwargs: drawn.append(fig) or [])
+    {"a": lambda: figure_experiment_a(df_a, tmp_path),
+     "b": lambda: figure_experiment_b(df_b, tmp_path),
+     "compromise": lambda: figure_compromise(df_a, tmp_path)}[which]()
+    (fig,) = drawn
+    assert fig.get_layout_engine() is None  # the layout is the fixed one
+    fig.set_dpi(150)
+    canvas = FigureCanvasAgg(fig)
+    canvas.draw()
+    renderer = canvas.get_renderer()
+    page = fig.bbox
+    texts = _layout_texts(fig)
+    assert len(texts) >= 15
+    boxes = []
+    for t in texts + [t for ax in fig.axes for t in ax.texts]:  # and the p-values of B
+        box = t.get_window_extent(renderer)
+        assert (box.x0 >= page.x0 - 0.5 and box.y0 >= page.y0 - 0.5 and box.x1 <= page.x1 + 0.5
+                and box.y1 <= page.y1 + 0.5), f"{t.get_text()!r} leaves the figure: {box}"
+        if t in texts:
+            boxes.append((t, box.shrunk(0.98, 0.98)))
+    for i, (t, box) in enumerate(boxes):
+        for u, other in boxes[i + 1:]:
+            assert not box.overlaps(other), f"{t.get_text()!r} overlaps {u.get_text()!r}"
+        for ax in fig.axes:  # and no label lies on a plotting area
+            assert not box.overlaps(ax.bbox), f"{t.get_text()!r} lies on an axes: {box}"

@@ -106,12 +106,33 @@ def _save(fig: Figure, out_dir, stem: str, formats: tuple[str, ...] = FORMATS) -
     for path in paths:
         if path.suffix == ".png":
             fig.savefig(path, dpi=150)
-            # an SVG saved next keeps the layout this draw computed: it is solved once
+            # a figure with a layout engine (the study's): an SVG saved next keeps the
+            # layout this draw computed, solved once
             fig.set_layout_engine("none")
         else:
             with rc_context({"svg.fonttype": "none", "svg.hashsalt": stem}):
                 fig.savefig(path, metadata={"Date": None})
     return paths
+
+
+def _fixed_layout(fig: Figure, *, left: float, right: float, bottom: float, top: float,
+                  wgap: float = 0.0, hgap: float = 0.0, suptitle: str | None = None) -> None:
+    """Place ``fig``'s grid of axes by margins and gaps in inches, and ``suptitle`` (if
+    any) 0.08 inches below the top edge.
+
+    Fixed instead of matplotlib's constrained layout, which measures every label before
+    the draw and costs as much as the draw of the Experiment-A figure; the margins hold
+    tick labels of up to five characters (the tests check that no text overlaps another
+    or leaves the figure).
+    """
+    width, height = fig.get_size_inches()
+    rows, cols = fig.axes[0].get_subplotspec().get_gridspec().get_geometry()
+    axes_w = (width - left - right - (cols - 1) * wgap) / cols
+    axes_h = (height - bottom - top - (rows - 1) * hgap) / rows
+    fig.subplots_adjust(left=left / width, right=1.0 - right / width, bottom=bottom / height,
+                        top=1.0 - top / height, wspace=wgap / axes_w, hspace=hgap / axes_h)
+    if suptitle is not None:
+        fig.suptitle(suptitle, y=1.0 - 0.08 / height)
 
 
 def _delay_label(delay_s: float) -> str:
@@ -130,7 +151,7 @@ def figure_experiment_a(df_a: pd.DataFrame, out_dir, stem: str = FIGURE_A,
     velocities = sorted(summary["velocity_m_per_s"].unique())
     limits = sorted(summary["limit_m"].unique())
     spacing = min(np.diff(limits)) if len(limits) > 1 else 0.01
-    fig = Figure(figsize=(12, 3.0 * len(delays) + 0.8), layout="constrained")
+    fig = Figure(figsize=(12, 3.0 * len(delays) + 0.8))
     axes = fig.subplots(len(delays), len(_A_PANELS), squeeze=False, sharex=True)
     for row, delay in enumerate(delays):
         for col, (metric, (title, ylabel, scale)) in enumerate(_A_PANELS.items()):
@@ -151,8 +172,9 @@ def figure_experiment_a(df_a: pd.DataFrame, out_dir, stem: str = FIGURE_A,
             if row == len(delays) - 1:
                 ax.set_xlabel("shift limit [cm] (0 = MMT)")
     axes[0][0].legend(title="target velocity", fontsize="small")
-    fig.suptitle("Experiment A: objective counterparts of Fig. 6 (mean ± SD), "
-                 f"MMT (limit 0) and {METHOD_TITLES[method]}")
+    _fixed_layout(fig, left=0.8, right=0.12, bottom=0.55, top=0.65, wgap=0.85, hgap=0.4,
+                  suptitle="Experiment A: objective counterparts of Fig. 6 (mean ± SD), "
+                           f"MMT (limit 0) and {METHOD_TITLES[method]}")
     return _save(fig, out_dir, stem, formats)
 
 
@@ -170,7 +192,7 @@ def figure_compromise(
         df_a = pair_rows(df_a, method)
     curves = cost_curves(df_a, model)
     best = predict_compromise(df_a, model)
-    fig = Figure(figsize=(7, 4.5), layout="constrained")
+    fig = Figure(figsize=(7, 4.5))
     ax = fig.subplots()
     for delay, curve in curves.groupby("delay_s", sort=True):
         line, = ax.plot(curve["limit_m"] * 1e2, curve["cost"], marker="o",
@@ -187,6 +209,7 @@ def figure_compromise(
     ax.set_title(f"Experiment A: compromise under the perceptual cost model, {METHOD_LABELS[method]}")
     ax.grid(alpha=0.3)
     ax.legend(fontsize="small")
+    _fixed_layout(fig, left=0.8, right=0.12, bottom=0.55, top=0.35)
     return _save(fig, out_dir, stem, formats)
 
 
@@ -218,7 +241,7 @@ def figure_experiment_b(
     delays = sorted(table["delay_s"].unique())
     x = np.arange(len(delays))
     width = 0.38
-    fig = Figure(figsize=(11, 7.5), layout="constrained")
+    fig = Figure(figsize=(11, 7.5))
     axes = fig.subplots(2, 2, squeeze=False).ravel()
     for ax, (column, sd_column, metric, title, ylabel) in zip(axes, _B_PANELS):
         tops = np.zeros(len(delays))
@@ -245,5 +268,7 @@ def figure_experiment_b(
         ax.set_title(title)
         ax.grid(axis="y", alpha=0.3)
         ax.legend(fontsize="small")
-    fig.suptitle(f"Experiment B: task performance, MMT vs {METHOD_TITLES[method]} (counterpart of Table 3)")
+    _fixed_layout(fig, left=0.8, right=0.12, bottom=0.55, top=0.65, wgap=0.85, hgap=0.75,
+                  suptitle=f"Experiment B: task performance, MMT vs {METHOD_TITLES[method]} "
+                           "(counterpart of Table 3)")
     return _save(fig, out_dir, stem, formats)

@@ -180,8 +180,8 @@ class _Figures:
     nothing the tables compute, so with two or more cores it runs on up to
     :data:`FIGURE_WORKERS` processes forked from this one: their imports and data are
     inherited, nothing is loaded twice. A figure's PNG and its SVG are two tasks, so the
-    largest figure is drawn on two cores (each builds and lays out the figure: cheaper
-    than the other file's draw). :meth:`draw` returns the paths the figure will
+    largest figure is drawn on two cores (each task builds the figure, cheaper than the
+    other file's draw; the layout is fixed, so both files show the same one). :meth:`draw` returns the paths the figure will
     have at once; :meth:`wait` returns when every figure is written and raises the first
     error of a figure here, the same exception it would raise in this process, so the
     report is written only after all its figures. Without ``fork`` (Windows, macOS'

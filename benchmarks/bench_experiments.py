@@ -6,7 +6,9 @@ trials) and Experiment B with 100 simulated subjects × 16 rounds (1,600 trials)
 does, into a fresh temporary directory, and prints for each the wall time of the sweep
 (pool start, trials, persistence, consolidation), the simulated seconds, the real-time
 factor (simulated seconds / wall seconds), the time to write the figures and the report,
-and the totals. Targets on a 2-core machine: both sweeps together within 4 s wall, both
+and the totals. The first report pays the import of matplotlib (about 0.3 s), the first
+Experiment-B report that of scipy.stats (about 0.5 s): a CLI run of one experiment pays
+them too. Targets on a 2-core machine: both sweeps together within 4 s wall, both
 figures-and-report steps together within 2 s.
 
 ``--profile`` also splits the per-trial cost, serially in this process, over a sample of

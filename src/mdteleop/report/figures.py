@@ -12,7 +12,8 @@
 The figures use :class:`matplotlib.figure.Figure` with an explicit Agg canvas, so no
 global backend is changed. SVGs keep text as text and carry no date, so reruns of the
 same data give equal files.
-Each function returns the paths it wrote (PNG first, then SVG).
+Each function returns the paths it wrote (PNG first, then SVG); ``formats`` (default
+both) lets one process write the PNG while another writes the SVG of the same figure.
 """
 
 from __future__ import annotations
@@ -46,9 +47,11 @@ __all__ = [
     "FIGURE_B",
     "FIGURE_COMPROMISE",
     "FIGURE_STEMS",
+    "FORMATS",
     "figure_compromise",
     "figure_experiment_a",
     "figure_experiment_b",
+    "figure_paths",
     "figure_stem",
     "format_p",
 ]
@@ -83,17 +86,53 @@ def format_p(p: float) -> str:
     return "p < 0.001" if p < 0.001 else f"p = {p:.3f}"
 
 
-def _save(fig: Figure, out_dir, stem: str) -> list[Path]:
+FORMATS: tuple[str, ...] = ("png", "svg")
+"""The files every figure is saved as, in this order."""
+
+
+def figure_paths(out_dir, stem: str, formats: tuple[str, ...] = FORMATS) -> list[Path]:
+    """The files a figure function writes for ``stem`` in ``out_dir`` (PNG, then SVG)."""
+    unknown = [f for f in formats if f not in FORMATS]
+    if unknown or not formats:
+        raise ValueError(f"formats must be some of {FORMATS}, got {formats!r}")
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    return [out / f"{stem}.{f}" for f in FORMATS if f in formats]
+
+
+def _save(fig: Figure, out_dir, stem: str, formats: tuple[str, ...] = FORMATS) -> list[Path]:
+    paths = figure_paths(out_dir, stem, formats)
+    Path(out_dir).mkdir(parents=True, exist_ok=True)
     FigureCanvasAgg(fig)
-    png, svg = out / f"{stem}.png", out / f"{stem}.svg"
-    fig.savefig(png, dpi=150)
-    # the SVG keeps the layout the PNG's draw computed: the constrained layout is solved once
-    fig.set_layout_engine("none")
-    with rc_context({"svg.fonttype": "none", "svg.hashsalt": stem}):
-        fig.savefig(svg, metadata={"Date": None})
-    return [png, svg]
+    for path in paths:
+        if path.suffix == ".png":
+            fig.savefig(path, dpi=150)
+            # a figure with a layout engine (the study's): an SVG saved next keeps the
+            # layout this draw computed, solved once
+            fig.set_layout_engine("none")
+        else:
+            with rc_context({"svg.fonttype": "none", "svg.hashsalt": stem}):
+                fig.savefig(path, metadata={"Date": None})
+    return paths
+
+
+def _fixed_layout(fig: Figure, *, left: float, right: float, bottom: float, top: float,
+                  wgap: float = 0.0, hgap: float = 0.0, suptitle: str | None = None) -> None:
+    """Place ``fig``'s grid of axes by margins and gaps in inches, and ``suptitle`` (if
+    any) 0.08 inches below the top edge.
+
+    Fixed instead of matplotlib's constrained layout, which measures every label before
+    the draw and costs as much as the draw of the Experiment-A figure; the margins hold
+    tick labels of up to five characters (the tests check that no text overlaps another
+    or leaves the figure).
+    """
+    width, height = fig.get_size_inches()
+    rows, cols = fig.axes[0].get_subplotspec().get_gridspec().get_geometry()
+    axes_w = (width - left - right - (cols - 1) * wgap) / cols
+    axes_h = (height - bottom - top - (rows - 1) * hgap) / rows
+    fig.subplots_adjust(left=left / width, right=1.0 - right / width, bottom=bottom / height,
+                        top=1.0 - top / height, wspace=wgap / axes_w, hspace=hgap / axes_h)
+    if suptitle is not None:
+        fig.suptitle(suptitle, y=1.0 - 0.08 / height)
 
 
 def _delay_label(delay_s: float) -> str:
@@ -101,7 +140,7 @@ def _delay_label(delay_s: float) -> str:
 
 
 def figure_experiment_a(df_a: pd.DataFrame, out_dir, stem: str = FIGURE_A,
-                        method: str = "mdt") -> list[Path]:
+                        method: str = "mdt", formats: tuple[str, ...] = FORMATS) -> list[Path]:
     """Fig.-6 counterpart from Experiment-A trials (columns of SPEC §6) of MMT and one MDT
     method (``method``; the other one's rows are left out); returns the paths."""
     if "method" in df_a.columns:
@@ -112,7 +151,7 @@ def figure_experiment_a(df_a: pd.DataFrame, out_dir, stem: str = FIGURE_A,
     velocities = sorted(summary["velocity_m_per_s"].unique())
     limits = sorted(summary["limit_m"].unique())
     spacing = min(np.diff(limits)) if len(limits) > 1 else 0.01
-    fig = Figure(figsize=(12, 3.0 * len(delays) + 0.8), layout="constrained")
+    fig = Figure(figsize=(12, 3.0 * len(delays) + 0.8))
     axes = fig.subplots(len(delays), len(_A_PANELS), squeeze=False, sharex=True)
     for row, delay in enumerate(delays):
         for col, (metric, (title, ylabel, scale)) in enumerate(_A_PANELS.items()):
@@ -133,9 +172,10 @@ def figure_experiment_a(df_a: pd.DataFrame, out_dir, stem: str = FIGURE_A,
             if row == len(delays) - 1:
                 ax.set_xlabel("shift limit [cm] (0 = MMT)")
     axes[0][0].legend(title="target velocity", fontsize="small")
-    fig.suptitle("Experiment A: objective counterparts of Fig. 6 (mean ± SD), "
-                 f"MMT (limit 0) and {METHOD_TITLES[method]}")
-    return _save(fig, out_dir, stem)
+    _fixed_layout(fig, left=0.8, right=0.12, bottom=0.55, top=0.65, wgap=0.85, hgap=0.4,
+                  suptitle="Experiment A: objective counterparts of Fig. 6 (mean ± SD), "
+                           f"MMT (limit 0) and {METHOD_TITLES[method]}")
+    return _save(fig, out_dir, stem, formats)
 
 
 def figure_compromise(
@@ -144,6 +184,7 @@ def figure_compromise(
     model: PerceptualCostModel = DEFAULT_COST_MODEL,
     stem: str = FIGURE_COMPROMISE,
     method: str = "mdt",
+    formats: tuple[str, ...] = FORMATS,
 ) -> list[Path]:
     """Mean perceptual cost vs. shift limit per delay, predicted and paper compromise
     marked, for MMT (limit 0) and one MDT method (``method``)."""
@@ -151,7 +192,7 @@ def figure_compromise(
         df_a = pair_rows(df_a, method)
     curves = cost_curves(df_a, model)
     best = predict_compromise(df_a, model)
-    fig = Figure(figsize=(7, 4.5), layout="constrained")
+    fig = Figure(figsize=(7, 4.5))
     ax = fig.subplots()
     for delay, curve in curves.groupby("delay_s", sort=True):
         line, = ax.plot(curve["limit_m"] * 1e2, curve["cost"], marker="o",
@@ -168,7 +209,8 @@ def figure_compromise(
     ax.set_title(f"Experiment A: compromise under the perceptual cost model, {METHOD_LABELS[method]}")
     ax.grid(alpha=0.3)
     ax.legend(fontsize="small")
-    return _save(fig, out_dir, stem)
+    _fixed_layout(fig, left=0.8, right=0.12, bottom=0.55, top=0.35)
+    return _save(fig, out_dir, stem, formats)
 
 
 _B_PANELS = (  # (table column, sd column, stats metric, title, y label)
@@ -187,6 +229,7 @@ def figure_experiment_b(
     statistics: pd.DataFrame | None = None,
     stem: str = FIGURE_B,
     method: str = "mdt",
+    formats: tuple[str, ...] = FORMATS,
 ) -> list[Path]:
     """Table-3 counterpart from Experiment-B trials of MMT and one MDT method
     (``method``); ``statistics`` defaults to
@@ -198,7 +241,7 @@ def figure_experiment_b(
     delays = sorted(table["delay_s"].unique())
     x = np.arange(len(delays))
     width = 0.38
-    fig = Figure(figsize=(11, 7.5), layout="constrained")
+    fig = Figure(figsize=(11, 7.5))
     axes = fig.subplots(2, 2, squeeze=False).ravel()
     for ax, (column, sd_column, metric, title, ylabel) in zip(axes, _B_PANELS):
         tops = np.zeros(len(delays))
@@ -225,5 +268,7 @@ def figure_experiment_b(
         ax.set_title(title)
         ax.grid(axis="y", alpha=0.3)
         ax.legend(fontsize="small")
-    fig.suptitle(f"Experiment B: task performance, MMT vs {METHOD_TITLES[method]} (counterpart of Table 3)")
-    return _save(fig, out_dir, stem)
+    _fixed_layout(fig, left=0.8, right=0.12, bottom=0.55, top=0.65, wgap=0.85, hgap=0.75,
+                  suptitle=f"Experiment B: task performance, MMT vs {METHOD_TITLES[method]} "
+                           "(counterpart of Table 3)")
+    return _save(fig, out_dir, stem, formats)

@@ -12,6 +12,11 @@ See tests/README.md.
 
 import os
 
+# MuJoCo picks its OpenGL back-end when it is first imported, which a test module may do at
+# collection: headless EGL for every in-process renderer (the camera workers get it from
+# ``mujoco.default_gl``); without it MuJoCo tries GLFW, which needs a display.
+os.environ.setdefault("MUJOCO_GL", "egl")
+
 import pytest
 from hypothesis import HealthCheck, settings
 from hypothesis.database import DirectoryBasedExampleDatabase

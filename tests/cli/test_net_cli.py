@@ -77,7 +77,13 @@ def test_key_is_required_and_checked(tmp_path, key, station):
 ])
 def test_bad_input_is_one_line_exit_2(key, args, needle):
     args = [str(key) if a == "K" else a for a in args]
+    policy = os.sched_getscheduler(0) if hasattr(os, "sched_getscheduler") else None
     one_line_error(runner.invoke(app, args), needle)
+    if policy is not None:  # a command that asked for SCHED_FIFO gave it back on the error path
+        after = os.sched_getscheduler(0)
+        if after != policy:  # put it back, so that no other test runs under SCHED_FIFO
+            os.sched_setscheduler(0, policy, os.sched_param(0))
+        assert after == policy
 
 
 def test_missing_vendor_library_is_bad_input(key, monkeypatch):

@@ -626,6 +626,7 @@ def relay_cmd(
     def _term(signum, frame):
         raise KeyboardInterrupt  # relay_main prints its counters and returns
 
+    prev_sched = None
     if realtime:
         import warnings
 
@@ -633,7 +634,7 @@ def relay_cmd(
 
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always", RuntimeWarning)
-            try_realtime()
+            prev_sched = try_realtime()
         for w in caught:
             typer.echo(f"relay: warning: {w.message}", err=True)
     old = signal.signal(signal.SIGTERM, _term)
@@ -647,6 +648,10 @@ def relay_cmd(
         _fail(str(e.strerror or e))
     finally:
         signal.signal(signal.SIGTERM, old)
+        if prev_sched is not None:  # called in-process (tests, a Python caller): the thread's policy as it was
+            from mdteleop.rt.loop import restore_scheduler
+
+            restore_scheduler(prev_sched)
 
 
 def summarize_cmd(

@@ -9,9 +9,23 @@ unknown names.
 
 from __future__ import annotations
 
+import struct
 from collections.abc import Mapping
 
 import numpy as np
+
+_PACKERS: dict[np.dtype, struct.Struct | None] = {}
+
+
+def _packer(dtype: np.dtype) -> struct.Struct | None:
+    """A ``struct`` layout equal to ``dtype``'s bytes (packed little-endian f8/i8 fields), or None."""
+    if dtype not in _PACKERS:
+        codes = {"<f8": "d", "<i8": "q"}
+        f = dtype.fields
+        ok = (dtype.names is not None and all(f[n][0].str in codes for n in dtype.names)
+              and all(f[n][1] == 8 * i for i, n in enumerate(dtype.names)) and dtype.itemsize == 8 * len(dtype.names))
+        _PACKERS[dtype] = struct.Struct("<" + "".join(codes[f[n][0].str] for n in dtype.names)) if ok else None
+    return _PACKERS[dtype]
 
 
 def make_dtype(spec: list[tuple[str, str]]) -> np.dtype:
@@ -24,12 +38,22 @@ def make_record(dtype: np.dtype, values: Mapping[str, float] | None = None, **kw
     # a zeroed bytearray viewed as the record: ~0.4 µs, where np.zeros of a structured dtype
     # takes ~3 µs (it inspects every field), and a simulated trial builds sixteen records;
     # the array is writeable and typed by numba exactly as np.zeros' would be
-    rec = np.frombuffer(bytearray(dtype.itemsize), dtype=dtype)
     merged = {**values, **kw} if values else kw
+    if merged and not merged.keys() <= dtype.fields.keys():
+        name = next(n for n in merged if n not in dtype.fields)
+        raise KeyError(f"unknown field {name!r} for record with fields {', '.join(dtype.names)}")
+    packer = _packer(dtype) if len(merged) * 4 >= len(dtype.names) else None
+    if packer is not None:
+        # many fields: packed by struct into the record's bytes (~2 µs for 41 fields, half of
+        # numpy's tuple assignment); a value struct does not take as the field's type (a float
+        # for an integer field, which numpy casts) takes numpy's path below, so the bytes are
+        # always those numpy's assignment gives (tests/core/test_records.py)
+        try:
+            return np.frombuffer(bytearray(packer.pack(*[merged.get(n, 0) for n in dtype.names])), dtype=dtype)
+        except (struct.error, TypeError, OverflowError, ValueError):
+            pass
+    rec = np.frombuffer(bytearray(dtype.itemsize), dtype=dtype)
     if merged:
-        if not merged.keys() <= dtype.fields.keys():
-            name = next(n for n in merged if n not in dtype.fields)
-            raise KeyError(f"unknown field {name!r} for record with fields {', '.join(dtype.names)}")
         if len(merged) * 4 < len(dtype.names):  # a few fields (state records): one by one, ~0.25 µs each
             for name, value in merged.items():
                 rec[name] = value

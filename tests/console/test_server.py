@@ -253,11 +253,11 @@ def test_console_process_imports_no_numeric_stack():
 
 
 def test_console_reporter_forwards_events():
-    from mdteleop.rt.common import Reporter
+    from mdteleop.rt.common import ConsoleReporter, Reporter
 
     a, b = F.socket_pair()
     try:
-        rep = F.ConsoleReporter("op", None, F.OpConsoleFeed(a), quiet=True)
+        rep = ConsoleReporter("op", None, F.OpConsoleFeed(a), quiet=True)
         assert isinstance(rep, Reporter)
         rep.event("warning", "a test event", t_s=1.5)
         msg = b.recv(4096)

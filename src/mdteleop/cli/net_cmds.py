@@ -467,7 +467,7 @@ def op_cmd(
             dev.close()
             raise
         if con is not None:
-            from mdteleop.console.feed import ConsoleReporter
+            from mdteleop.rt.common import ConsoleReporter
 
             reporter = ConsoleReporter("op", lg, con[0], quiet=quiet)
         else:

@@ -451,31 +451,3 @@ def arm_message(counter: int) -> bytes:
 
 def control_message(on: bool) -> bytes:
     return CONTROL.pack(T_CONTROL, 1 if on else 0)
-
-
-@functools.cache
-def _console_reporter():
-    from mdteleop.rt.common import Reporter
-
-    class ConsoleReporter(Reporter):
-        """A station :class:`~mdteleop.rt.common.Reporter` that also forwards every event to the
-        console (non-blocking, like everything on the feed)."""
-
-        def __init__(self, station: str, log, feed: OpConsoleFeed, *, quiet: bool = False, stream=None) -> None:
-            super().__init__(station, log, stream=stream, quiet=quiet)
-            self.feed = feed
-
-        def event(self, kind: str, text: str, **extra) -> None:
-            super().event(kind, text, **extra)
-            self.feed.event(kind, text, extra.get("t_s"))
-
-    ConsoleReporter.__module__, ConsoleReporter.__qualname__ = __name__, "ConsoleReporter"
-    return ConsoleReporter
-
-
-def __getattr__(name: str):
-    # ``ConsoleReporter`` is built on first access (it subclasses ``rt.common.Reporter``, whose
-    # imports the console process must not pay for; see :func:`_op_layout`)
-    if name == "ConsoleReporter":
-        return _console_reporter()
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

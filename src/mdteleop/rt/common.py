@@ -105,6 +105,19 @@ class Reporter:
             self.log.write_event(kind, text, **extra)
 
 
+class ConsoleReporter(Reporter):
+    """A :class:`Reporter` that also forwards every event to the operator console's feed
+    (``console.feed.OpConsoleFeed``: non-blocking, like everything on the feed)."""
+
+    def __init__(self, station: str, log, feed, *, quiet: bool = False, stream: TextIO | None = None) -> None:
+        super().__init__(station, log, stream=stream, quiet=quiet)
+        self.feed = feed
+
+    def event(self, kind: str, text: str, **extra: Any) -> None:
+        super().event(kind, text, **extra)
+        self.feed.event(kind, text, extra.get("t_s"))
+
+
 def log_status(log) -> dict | None:
     """The log's account of its messages (:meth:`~mdteleop.net.mcaplog.ProcessLogger.status`:
     queued, dropped, writer state), for a run's result; None without a log."""

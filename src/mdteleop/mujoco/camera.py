@@ -78,8 +78,6 @@ class MujocoRender(CameraBackend):
         self.renderer = None
         try:
             self._build(sc)
-        except BackendUnavailable:
-            raise
         except Exception as e:  # noqa: BLE001 - no EGL/OSMesa, no display for GLFW
             raise BackendUnavailable(f"--camera mujoco: cannot render with MUJOCO_GL={default_gl()} "
                                      f"({' '.join(str(e).split())}); {GL_HINT}") from None

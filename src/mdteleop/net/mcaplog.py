@@ -392,10 +392,10 @@ def _make_row_encoder(cls: type):
     # %r is repr (the shortest round-trip form json.dumps writes), %d is str(int(v))
     spec = {"float": "%r", "int": "%d", "bool": "%s", "v3": "[%r,%r,%r]"}
     template = "{" + ",".join(key + spec[kind] for key, (_, kind, _) in zip(keys, parts)) + "}"
-    idx = [j + c for _, kind, j in parts for c in (range(3) if kind == "v3" else (0,))]
-    gather = operator.itemgetter(*idx)
-    bools = [n for n, (_, kind, _) in enumerate(p for p in parts for _ in (range(3) if p[1] == "v3" else (0,)))
-             if kind == "bool"]
+    # one (row index, kind) per value the template formats (a v3 field gives three)
+    flat = [(j + c, kind) for _, kind, j in parts for c in (range(3) if kind == "v3" else (0,))]
+    gather = operator.itemgetter(*(i for i, _ in flat))
+    bools = [n for n, (_, kind) in enumerate(flat) if kind == "bool"]
 
     def encode_any(vals) -> str:
         out = []

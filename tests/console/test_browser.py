@@ -73,11 +73,16 @@ def _page(browser, url):
 
 def _control(pg):
     """Make ``pg`` the controlling tab: a tab that opened while the last test's tab was still
-    closing views until the server has seen the close, then takes the free control."""
+    closing views until the server has seen the close, then takes the free control. The intro
+    (shown to the run's first controlling tab) is closed, so that a test does not depend on the
+    intro test having run before it."""
     if pg.evaluate("mdt.role") != "controller":
         pg.wait_for_selector("#takecontrol:not([hidden])", timeout=10000)
         pg.click("#takecontrol")
         pg.wait_for_function("mdt.role === 'controller'", timeout=10000)
+    if pg.evaluate("!!(mdt.view && mdt.view.id === 'intro')"):
+        pg.click("#viewsubmit")
+        pg.wait_for_selector("#view", state="hidden", timeout=10000)
     return pg
 
 
@@ -124,7 +129,7 @@ def test_page_needs_its_token_and_own_origin_and_shows_the_intro(browser, local_
 
 
 def test_drag_lowers_the_master_until_contact_and_the_delayed_scene_shows_it(browser, local_console):
-    pg = _page(browser, local_console)
+    pg = _control(_page(browser, local_console))
     try:
         _wait_running(pg)
         box = pg.locator("#video").bounding_box()
@@ -152,8 +157,9 @@ def test_drag_lowers_the_master_until_contact_and_the_delayed_scene_shows_it(bro
         pg.context.close()
 
 
-def _press(pg, stop_n=0.3):
-    pg.keyboard.down("ArrowDown")
+def _press(pg, stop_n=0.3, held=False):
+    if not held:
+        pg.keyboard.down("ArrowDown")
     pg.wait_for_function(f"mdt.state && mdt.state.fn > {stop_n}", timeout=30000, polling=5)
     pg.keyboard.up("ArrowDown")
     time.sleep(0.8)
@@ -163,17 +169,21 @@ def _press(pg, stop_n=0.3):
 
 
 def test_switching_mmt_to_mdt_dt_starts_a_new_trial_and_lists_both(browser, local_console):
-    pg = _page(browser, local_console)
+    pg = _control(_page(browser, local_console))
     try:
         rows = {}
         for method in ("mmt", "mdt-dt"):
+            n = pg.evaluate("mdt.local.trials.length")
             pg.click(f"#seg-method button[data-method={method}]")
+            held = method == "mdt-dt"
+            if held:  # pressed while the switch ends the trial and the next OP starts: the key is kept
+                pg.keyboard.down("ArrowDown")
             pg.wait_for_function(f"mdt.config && mdt.config.method === '{method}' && mdt.local.settings.method === '{method}'",
                                  timeout=60000)
             _wait_running(pg)
-            n = pg.evaluate("mdt.local.trials.length")
-            time.sleep(0.3)
-            _press(pg)
+            if not held:
+                time.sleep(0.3)
+            _press(pg, held=held)
             pg.wait_for_function(f"mdt.local.trials.length > {n}", timeout=30000)
             rows[method] = pg.evaluate("mdt.local.trials[mdt.local.trials.length - 1]")
         frame = 1 / 30

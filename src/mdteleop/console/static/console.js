@@ -461,7 +461,9 @@ function setupInput() {
   window.addEventListener("keydown", (e) => {
     if (!(e.key in KEYMAP) || e.target.tagName === "SELECT" || e.target.tagName === "INPUT") return;
     e.preventDefault();  // the page never scrolls: arrow keys are the master's
-    if (!canDrive()) return;
+    // a key is held whether or not the page may drive now: a key pressed between two trials (no
+    // OP config yet) or before control was taken moves the handle once driving is possible,
+    // instead of being lost until it is pressed again
     if (!keys.has(e.key)) { keys.add(e.key); sendKeys(); }
   });
   window.addEventListener("keyup", (e) => {
@@ -478,14 +480,15 @@ function setupInput() {
 }
 
 function sendKeys() {
+  clearTimeout(keyTimer);
+  if (keys.size) keyTimer = setTimeout(sendKeys, KEY_REPEAT_MS);  // the key state is repeated while held
+  if (!canDrive()) return;
   const sp = parseFloat($("speed").value) || 0.1;
   let d = [0, 0, 0];
   for (const k of keys) d = d.map((c, i) => c + KEYMAP[k][i]);
   const n = Math.hypot(...d);
   const vel = n > 0 ? d.map((c) => (sp * c) / n) : [0, 0, 0];
   send({ type: "pointer", drag: false, keys: keys.size > 0, vx: vel[0], vy: vel[1], vz: vel[2] });
-  clearTimeout(keyTimer);
-  if (keys.size) keyTimer = setTimeout(sendKeys, KEY_REPEAT_MS);
 }
 
 // ---------- local mode: settings and trials

@@ -62,6 +62,15 @@ def make_record(dtype: np.dtype, values: Mapping[str, float] | None = None, **kw
     return rec
 
 
+def copy_record(template: np.ndarray) -> np.ndarray:
+    """A new record holding ``template``'s bytes (~0.5 µs): for a record that is the same for
+    many trials, built once by ``make_record`` (4-7 µs for 20-47 fields) and copied after."""
+    # through bytes: ``bytearray(template)`` itself would go through the buffer protocol, which
+    # spells out the structured format field by field (~4 µs), and ``template.copy()`` copies
+    # field by field (~14 µs)
+    return np.frombuffer(bytearray(template.tobytes()), dtype=template.dtype)
+
+
 def record_to_dict(rec: np.ndarray) -> dict[str, float | int]:
     """Plain dict of a length-1 record (Python scalars)."""
     r = rec[0]

@@ -33,7 +33,7 @@ import numpy as np
 from numba import njit
 
 from mdteleop.core.messages import MSG_LEN
-from mdteleop.core.records import make_record
+from mdteleop.core.records import copy_record, make_record
 from mdteleop.sim.rng import draw_normal, draw_random
 
 CHANNEL_PARAMS = np.dtype([
@@ -52,6 +52,9 @@ CHANNEL_STATE = np.dtype([
 ])
 
 
+_CHANNEL_STATE0 = make_record(CHANNEL_STATE, last_deliver=-1)  # a new channel's state, copied per channel
+
+
 def wheel_size(params: np.ndarray) -> int:
     """Slots needed for the delay and 8 sigma of jitter, as a power of two."""
     q = params[0]
@@ -68,7 +71,7 @@ class ChannelBuffers:
 
     def __init__(self, params: np.ndarray, slot_capacity: int = 8):
         self.p = params
-        self.st = make_record(CHANNEL_STATE, last_deliver=-1)
+        self.st = copy_record(_CHANNEL_STATE0)
         w = wheel_size(params)
         # not zeroed: a slot's rows are read only below its count, after they were written
         # (zeroing 16-128 KB per channel was ~5 µs of each trial's set-up per channel)

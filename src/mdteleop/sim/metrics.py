@@ -94,13 +94,14 @@ def metrics_from_summary(res, summ: np.ndarray, n_ticks: int, energy_j: float) -
     """Metrics of a trial of ``n_ticks`` ticks from its streamed summary and the OP's final
     passivity-observer energy [J]."""
     dt = res.scenario.dt_s
-    ih, iv = int(summ[S_I_HAPTIC]), int(summ[S_I_VISUAL])
+    s = summ.tolist()  # Python floats: the same values, without numpy's per-index cost
+    ih, iv = int(s[S_I_HAPTIC]), int(s[S_I_VISUAL])
     if n_ticks == 0:
         return _assemble(res, math.nan, math.nan, None, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
     return _assemble(res, ih * dt if ih >= 0 else math.nan, iv * dt if iv >= 0 else math.nan,
-                     float(summ[S_SIGMA_HAPTIC]) if ih >= 0 else None,
-                     float(summ[S_JUMP_MAX]), float(math.sqrt(summ[S_DF2_MAX]) / dt),
-                     float(math.sqrt(summ[S_FM2_MAX])), float(math.sqrt(summ[S_FE2_MAX])),
+                     s[S_SIGMA_HAPTIC] if ih >= 0 else None,
+                     s[S_JUMP_MAX], math.sqrt(s[S_DF2_MAX]) / dt,
+                     math.sqrt(s[S_FM2_MAX]), math.sqrt(s[S_FE2_MAX]),
                      float(energy_j), float((n_ticks - 1) * dt + dt))
 
 
@@ -133,16 +134,18 @@ def compute_metrics(res, rec: np.ndarray) -> dict:
 def _assemble(res, th: float, tv: float, shift: float | None, jump: float, rate_max: float,
               peak_m: float, peak_e: float, energy: float, duration: float) -> dict:
     """The metrics dict from the trial's reductions over the ticks and its per-trial data."""
-    cells = res.top_cells
+    # the few cells and touches as Python floats at once: indexing numpy per value costs more
+    # than the arithmetic (the same IEEE operations, so the same values)
     est = {}
     est_t = {}
-    for c in range(cells.shape[0]):
-        if cells[c, TOPS.CELL_MEASURED] != 0.0:
-            est[str(c)] = float(cells[c, TOPS.CELL_K_SENT])
-            est_t[str(c)] = float(cells[c, TOPS.CELL_EST_TIME])
-    touches = res.touches
-    ident = touches[:, O.TR_K_IDENTIFIED]
-    errors = int(np.sum(~np.isfinite(ident) | (np.abs(ident - res.true_k) > 1e-6 * res.true_k)))
+    for c, cell in enumerate(res.top_cells.tolist()):
+        if cell[TOPS.CELL_MEASURED] != 0.0:
+            est[str(c)] = cell[TOPS.CELL_K_SENT]
+            est_t[str(c)] = cell[TOPS.CELL_EST_TIME]
+    touches = res.touches.tolist()
+    true_k = res.true_k.tolist()
+    errors = sum(1 for touch, k in zip(touches, true_k)
+                 if not math.isfinite(touch[O.TR_K_IDENTIFIED]) or abs(touch[O.TR_K_IDENTIFIED] - k) > 1e-6 * k)
     done = math.isfinite(res.operator_done_s)
     task_time = res.operator_done_s - res.scenario.operator.idle_s if done else math.nan
     m = {
@@ -163,11 +166,11 @@ def _assemble(res, th: float, tv: float, shift: float | None, jump: float, rate_
         "time_error": bool((not done) or task_time > TIME_LIMIT_S),
         "stiffness_errors": errors,
         "touches": [
-            {"true_k_n_per_m": float(res.true_k[i]),
-             "perceived_k_n_per_m": _num(touches[i, O.TR_K_PERCEIVED]),
-             "identified_k_n_per_m": _num(touches[i, O.TR_K_IDENTIFIED]),
-             "max_force_n": _num(touches[i, O.TR_F_MAX])}
-            for i in range(touches.shape[0])
+            {"true_k_n_per_m": k,
+             "perceived_k_n_per_m": _num(touch[O.TR_K_PERCEIVED]),
+             "identified_k_n_per_m": _num(touch[O.TR_K_IDENTIFIED]),
+             "max_force_n": _num(touch[O.TR_F_MAX])}
+            for touch, k in zip(touches, true_k)
         ],
         "duration_s": duration,
     }

@@ -29,6 +29,7 @@ same seed gives identical output.
 from __future__ import annotations
 
 import math
+import pickle
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -40,7 +41,7 @@ from mdteleop.core.displacement import new_history
 from mdteleop.core.estimation import new_rls
 from mdteleop.core.filters import lowpass_alpha
 from mdteleop.core.geometry import plane_basis
-from mdteleop.core.records import make_record
+from mdteleop.core.records import copy_record, make_record
 from mdteleop.sim import channel as C
 from mdteleop.sim import metrics as SM
 from mdteleop.sim import operator as O
@@ -226,42 +227,77 @@ def _area_grid(sc: Scenario) -> tuple[float, float, float, float, int, int]:
     return -n * w / 2.0, -depth / 2.0, w, depth, n, 1
 
 
-def build_params(sc: Scenario) -> dict[str, np.ndarray]:
-    """All records of a trial from a scenario (SI everywhere)."""
-    dt = sc.dt_s
+CONDITION_CACHE_MAX = 512
+"""Bound of the per-condition record cache (entries of a few KB each, so at most ~2 MB);
+when full it is emptied and refilled."""
+_CONDITION_CACHE: dict[tuple, tuple] = {}
+
+
+def _fields(model) -> bytes:
+    """The exact field values of a validated config as a cache key: pickled, so ``-0.0`` and
+    ``0.0``, ``1`` and ``1.0`` differ as the records built from them would (equal bytes unpickle
+    to equal values; ~1 µs for 27 fields)."""
+    return pickle.dumps(tuple(model.__dict__.values()), 5)
+
+
+def _per_condition(key: tuple, build):
+    """``build()`` once per ``key``: what every trial of a condition shares (the records that
+    depend only on parts of the validated scenario) is built by its first trial and copied by
+    the others (``copy_record``), instead of read from the configs and packed again."""
+    hit = _CONDITION_CACHE.get(key)
+    if hit is None:
+        if len(_CONDITION_CACHE) >= CONDITION_CACHE_MAX:
+            _CONDITION_CACHE.clear()
+        hit = _CONDITION_CACHE[key] = build()
+    return hit
+
+
+def _op_record(sc: Scenario) -> np.ndarray:
+    """OP_PARAMS of a scenario (reads rate_hz, op, top and world)."""
     u0, v0, cu, cv, nu, nv = _area_grid(sc)
-    n = sc.world.normal
-    d = sc.world.offset_m
-    op_p = make_record(OPS.OP_PARAMS, dt_s=dt, mdt=int(sc.op.displaced), limit_m=sc.op.shift_limit_m,
+    return make_record(OPS.OP_PARAMS, dt_s=sc.dt_s, mdt=int(sc.op.displaced), limit_m=sc.op.shift_limit_m,
                        include_dt=int(sc.op.method == "mdt-dt"), measuring_time_s=sc.stiffness_latency_s,
                        video_extra_s=sc.op.video_extra_s, margin_s=sc.op.margin_s, damping_n_s_per_m=sc.op.damping_n_s_per_m,
                        f_max_n=sc.world.device_f_max_n, u0_m=u0, v0_m=v0, cell_u_m=cu, cell_v_m=cv, nu=nu, nv=nv,
                        delay_alpha=sc.op.delay_alpha, delay_max_rate=sc.op.delay_max_rate,
                        stale_s=sc.op.stale_s, ramp_s=sc.op.ramp_s)
+
+
+def _top_record(sc: Scenario) -> np.ndarray:
+    """TOP_PARAMS of a scenario (reads rate_hz, top and world)."""
+    dt = sc.dt_s
+    u0, v0, cu, cv, nu, nv = _area_grid(sc)
     t = sc.top
-    top_p = make_record(TOPS.TOP_PARAMS, dt_s=dt, kp_n_per_m=t.kp_n_per_m, kd_n_s_per_m=t.kd_n_s_per_m,
-                        b_ff_n_s_per_m=sc.world.slave_b_n_s_per_m, kd_contact_n_s_per_m=t.kd_contact_n_s_per_m,
-                        f_thresh_n=t.f_thresh_n, f_max_n=t.f_max_n, v_max_m_per_s=t.v_max_m_per_s,
-                        contact_force_n=t.contact_force_n, contact_margin_m=t.contact_margin_m,
-                        measuring_time_s=t.measuring_time_s, min_samples=t.min_samples,
-                        release_rel_std=t.release_rel_std, deadband_rel=t.deadband_rel, rls_lambda=t.rls_lambda,
-                        update_rel_std=t.update_rel_std,
-                        fs_cutoff_hz=sc.world.force_cutoff_hz,
-                        k_min_n_per_m=t.k_min_n_per_m, k_max_n_per_m=t.k_max_n_per_m,
-                        repeat_count=t.repeat_count, repeat_interval_s=t.repeat_interval_s, refresh_s=t.refresh_s,
-                        update_min_interval_s=t.update_min_interval_s,
-                        u0_m=u0, v0_m=v0, cell_u_m=cu, cell_v_m=cv, nu=nu, nv=nv,
-                        plane_deadband_m=t.plane_deadband_m, plane_deadband_rad=t.plane_deadband_rad,
-                        min_fit_points=t.min_fit_points, watchdog_s=t.watchdog_s, stop_s=t.stop_s,
-                        max_cmd_age_s=t.max_cmd_age_s, clock_offset_s=0.0, clock_synced=1,
-                        # the simulated channel never queues commands behind a stall: no lateness check
-                        # (the runtime sets cmd_age_ref_s from its clock estimate), no workspace bound
-                        cmd_age_ref_s=-1.0, max_cmd_late_s=t.max_cmd_late_s, ws_half_m=0.0,
-                        fs_alpha=lowpass_alpha(sc.world.force_cutoff_hz, dt))
+    return make_record(TOPS.TOP_PARAMS, dt_s=dt, kp_n_per_m=t.kp_n_per_m, kd_n_s_per_m=t.kd_n_s_per_m,
+                       b_ff_n_s_per_m=sc.world.slave_b_n_s_per_m, kd_contact_n_s_per_m=t.kd_contact_n_s_per_m,
+                       f_thresh_n=t.f_thresh_n, f_max_n=t.f_max_n, v_max_m_per_s=t.v_max_m_per_s,
+                       contact_force_n=t.contact_force_n, contact_margin_m=t.contact_margin_m,
+                       measuring_time_s=t.measuring_time_s, min_samples=t.min_samples,
+                       release_rel_std=t.release_rel_std, deadband_rel=t.deadband_rel, rls_lambda=t.rls_lambda,
+                       update_rel_std=t.update_rel_std,
+                       fs_cutoff_hz=sc.world.force_cutoff_hz,
+                       k_min_n_per_m=t.k_min_n_per_m, k_max_n_per_m=t.k_max_n_per_m,
+                       repeat_count=t.repeat_count, repeat_interval_s=t.repeat_interval_s, refresh_s=t.refresh_s,
+                       update_min_interval_s=t.update_min_interval_s,
+                       u0_m=u0, v0_m=v0, cell_u_m=cu, cell_v_m=cv, nu=nu, nv=nv,
+                       plane_deadband_m=t.plane_deadband_m, plane_deadband_rad=t.plane_deadband_rad,
+                       min_fit_points=t.min_fit_points, watchdog_s=t.watchdog_s, stop_s=t.stop_s,
+                       max_cmd_age_s=t.max_cmd_age_s, clock_offset_s=0.0, clock_synced=1,
+                       # the simulated channel never queues commands behind a stall: no lateness check
+                       # (the runtime sets cmd_age_ref_s from its clock estimate), no workspace bound
+                       cmd_age_ref_s=-1.0, max_cmd_late_s=t.max_cmd_late_s, ws_half_m=0.0,
+                       fs_alpha=lowpass_alpha(sc.world.force_cutoff_hz, dt))
+
+
+def _world_part(sc: Scenario) -> tuple[np.ndarray, np.ndarray, tuple[float, float, float], np.ndarray]:
+    """WORLD_PARAMS, the task's targets, the device start and the true stiffness under each
+    target of a scenario (reads rate_hz, world, operator.task and operator.start_height_m)."""
+    dt = sc.dt_s
+    u0, v0, cu, cv, nu, nv = _area_grid(sc)
     wc = sc.world
-    o = sc.operator
+    n = wc.normal
     targets, start = task_geometry(sc)
-    w_v = dict(dt_s=dt, env_nx=n[0], env_ny=n[1], env_nz=n[2], env_d_m=d,
+    w_v = dict(dt_s=dt, env_nx=n[0], env_ny=n[1], env_nz=n[2], env_d_m=wc.offset_m,
                env_u0_m=u0, env_v0_m=v0, env_cell_u_m=cu, env_cell_v_m=cv, env_nu=nu, env_nv=nv,
                env_b_n_s_per_m=wc.damping_n_s_per_m,
                contact_model=W.CONTACT_HUNT_CROSSLEY if wc.contact_model == "hunt-crossley" else 0,
@@ -278,27 +314,56 @@ def build_params(sc: Scenario) -> dict[str, np.ndarray]:
                dev_f_max_n=wc.device_f_max_n, dev_resolution_m=wc.device_resolution_m,
                dev_workspace_m=wc.device_workspace_m, dev_vel_cutoff_hz=wc.device_vel_cutoff_hz,
                dev_x0=start[0], dev_y0=start[1], dev_z0=start[2])
-    w_p = make_record(W.WORLD_PARAMS, w_v, **W.derived_world_params(w_v))
-    liver = o.task == "liver"
-    o_p = make_record(O.OPERATOR_PARAMS, dt_s=dt, hand_k_n_per_m=o.hand_k_n_per_m, hand_b_n_s_per_m=o.hand_b_n_s_per_m,
-                      v_approach_m_per_s=o.velocity_m_per_s, rt_haptic_s=o.rt_haptic_s, rt_visual_s=o.rt_visual_s,
-                      react_visual=int(o.react_visual), f_detect_n=o.f_detect_n, weber_force=o.weber_force,
-                      f_target_n=o.f_target_n, force_gain_m_per_s_per_n=o.force_gain_m_per_s_per_n,
-                      perception_delay_s=o.perception_delay_s, press_time_s=o.press_time_s,
-                      v_release_m_per_s=o.v_release_m_per_s, release_height_m=o.release_height_m,
-                      anticipate=int(o.anticipate if o.anticipate is not None else liver),
-                      slow_gap_m=o.slow_gap_m, slow_factor=o.slow_factor,
-                      move_and_wait=int(o.move_and_wait if o.move_and_wait is not None else liver),
-                      wait_tol_m=o.wait_tol_m, hover_height_m=o.hover_height_m, v_move_m_per_s=o.v_move_m_per_s,
-                      idle_s=o.idle_s, weber_stiffness=o.weber_stiffness, nx=n[0], ny=n[1], nz=n[2], d_m=d,
-                      perception_lag_ticks=int(o.perception_delay_s / dt + 0.5))
+    return make_record(W.WORLD_PARAMS, w_v, **W.derived_world_params(w_v)), targets, start, true_stiffness(sc, targets)
+
+
+def _channel_records(sc: Scenario) -> tuple[np.ndarray, np.ndarray]:
+    """CHANNEL_PARAMS of the forward and the backward direction (reads rate_hz and network)."""
     net = sc.network
-    fwd, bwd = (C.channel_params(delay, dt, jitter_s=net.jitter_s, reorder=net.reorder, loss=net.loss,
-                                 duplicate=net.duplicate, burst=net.burst, burst_len=net.burst_len)
-                for delay in (net.forward_s, net.backward_s))
+    return tuple(C.channel_params(delay, sc.dt_s, jitter_s=net.jitter_s, reorder=net.reorder, loss=net.loss,
+                                  duplicate=net.duplicate, burst=net.burst, burst_len=net.burst_len)
+                 for delay in (net.forward_s, net.backward_s))
+
+
+def _operator_record(sc: Scenario) -> np.ndarray:
+    """OPERATOR_PARAMS of a scenario: the simulated subject's own, different in every trial of
+    a sweep, so built every time."""
+    o = sc.operator
+    n = sc.world.normal
+    liver = o.task == "liver"
+    dt = sc.dt_s
+    return make_record(O.OPERATOR_PARAMS, dt_s=dt, hand_k_n_per_m=o.hand_k_n_per_m, hand_b_n_s_per_m=o.hand_b_n_s_per_m,
+                       v_approach_m_per_s=o.velocity_m_per_s, rt_haptic_s=o.rt_haptic_s, rt_visual_s=o.rt_visual_s,
+                       react_visual=int(o.react_visual), f_detect_n=o.f_detect_n, weber_force=o.weber_force,
+                       f_target_n=o.f_target_n, force_gain_m_per_s_per_n=o.force_gain_m_per_s_per_n,
+                       perception_delay_s=o.perception_delay_s, press_time_s=o.press_time_s,
+                       v_release_m_per_s=o.v_release_m_per_s, release_height_m=o.release_height_m,
+                       anticipate=int(o.anticipate if o.anticipate is not None else liver),
+                       slow_gap_m=o.slow_gap_m, slow_factor=o.slow_factor,
+                       move_and_wait=int(o.move_and_wait if o.move_and_wait is not None else liver),
+                       wait_tol_m=o.wait_tol_m, hover_height_m=o.hover_height_m, v_move_m_per_s=o.v_move_m_per_s,
+                       idle_s=o.idle_s, weber_stiffness=o.weber_stiffness, nx=n[0], ny=n[1], nz=n[2],
+                       d_m=sc.world.offset_m, perception_lag_ticks=int(o.perception_delay_s / dt + 0.5))
+
+
+def build_params(sc: Scenario) -> dict[str, np.ndarray]:
+    """All records of a trial from a scenario (SI everywhere), each a new array the caller
+    may change. Those that depend only on parts of the scenario that every trial of a
+    condition shares are built once per distinct part and copied (``_per_condition``): in a
+    sweep the TOP's, the world's and the channels' records differ between conditions only."""
+    rate = sc.rate_hz
+    world = _fields(sc.world)
+    top = _fields(sc.top)
+    op_p = _per_condition(("op", rate, world, top, _fields(sc.op)), lambda: _op_record(sc))
+    top_p = _per_condition(("top", rate, world, top), lambda: _top_record(sc))
+    w_p, targets, start, true_k = _per_condition(
+        ("world", rate, world, pickle.dumps((sc.operator.task, sc.operator.start_height_m))), lambda: _world_part(sc))
+    fwd, bwd = _per_condition(("channels", rate, _fields(sc.network)), lambda: _channel_records(sc))
+    bwd = copy_record(bwd)
     # the three backward streams share one (read-only) parameter record
-    return {"op": op_p, "top": top_p, "world": w_p, "operator": o_p, "channels": [fwd, bwd, bwd, bwd],
-            "targets": targets, "start": start}
+    return {"op": copy_record(op_p), "top": copy_record(top_p), "world": copy_record(w_p),
+            "operator": _operator_record(sc), "channels": [copy_record(fwd), bwd, bwd, bwd],
+            "targets": targets.copy(), "start": start, "true_k": true_k.copy()}
 
 
 def task_geometry(sc: Scenario) -> tuple[np.ndarray, tuple[float, float, float]]:
@@ -347,14 +412,18 @@ def packet_counts(chans) -> dict[str, dict[str, int]]:
     duplicated and had no room for."""
     packets = {}
     for name, c in zip(M.STREAM_NAMES, chans):
-        s = c.st[0]
+        # the whole state as Python ints at once (indexing the record per field costs ~0.3 µs each)
+        st = dict(zip(C.CHANNEL_STATE.names, c.st[0].item()))
         # as the networked OP counts them: received = distinct packets (a duplicate copy is
         # refused there), lost = every packet that did not arrive for a reason other than
         # being still in flight (random loss and, never in practice, no room)
-        packets[name] = {"sent": int(s["sent"]), "received": max(0, int(s["delivered"]) - int(s["duplicated"])),
-                         "lost": int(s["lost"]) + int(s["overflow"]),
-                         "duplicated": int(s["duplicated"]), "overflow": int(s["overflow"])}
+        packets[name] = {"sent": st["sent"], "received": max(0, st["delivered"] - st["duplicated"]),
+                         "lost": st["lost"] + st["overflow"],
+                         "duplicated": st["duplicated"], "overflow": st["overflow"]}
     return packets
+
+
+_SENSOR_GEOMETRY = W.default_sensor_geometry()
 
 
 def run_trial(sc: Scenario, record: bool = True) -> TrialResult:
@@ -379,19 +448,22 @@ def run_trial(sc: Scenario, record: bool = True) -> TrialResult:
     cells = top_cells(sc)
     rls = new_rls()
     fitbuf = np.zeros((64, 3))
-    geom = W.default_sensor_geometry()
+    geom = _SENSOR_GEOMETRY.copy()
     top_in = np.zeros((512, M.MSG_LEN))
     top_out = np.zeros((TOPS.outbox_rows(n_areas), M.MSG_LEN))
     # world
     start = pr["start"]
-    w_st = W.new_world_state(pr["world"], start)
+    # the initial world and operator states depend only on the start position
+    w_st0, o_st0 = _per_condition(("initial states", pickle.dumps(start)),
+                                  lambda: (W.new_world_state(pr["world"], start), O.new_operator_state(start)))
+    w_st = copy_record(w_st0)
     env_k = np.asarray(sc.world.areas, dtype=np.float64)
     cam_q = W.camera_queue(pr["world"])
     ranges = np.full(geom.shape[0], np.nan)
     frame = np.zeros(M.MSG_LEN)
     # operator
     targets = np.ascontiguousarray(pr["targets"], dtype=np.float64)
-    o_st = O.new_operator_state(start)
+    o_st = copy_record(o_st0)
     categories = np.asarray(sc.operator.categories_n_per_m, dtype=np.float64)
     results = np.full((targets.shape[0], O.TR_COLS), np.nan)
     perc_buf = np.zeros(max(2, int(sc.operator.perception_delay_s / dt) + 2))
@@ -410,7 +482,7 @@ def run_trial(sc: Scenario, record: bool = True) -> TrialResult:
                   *cargs, *streams, summ, rec)
     rec = rec[:n_run]
     packets = packet_counts(chans)
-    true_k = true_stiffness(sc, targets)  # ground truth for identification errors
+    true_k = pr["true_k"]  # ground truth for identification errors
     o = o_st[0]
     res = TrialResult(scenario=sc, rec=rec, touches=results, targets=targets,
                       true_k=true_k, packets=packets, top_cells=cells, op_map=kmap,

@@ -33,7 +33,7 @@ from mdteleop.core.displacement import (
 )
 from mdteleop.core.geometry import plane_basis, plane_coords_in
 from mdteleop.core.model import MAP_COLS, MAP_K, MAP_MEASURED, MAP_REL_STD, MAP_T_UPDATE, cell_index
-from mdteleop.core.records import make_record
+from mdteleop.core.records import copy_record, make_record
 from mdteleop.core.rendering import render_plane, saturate3
 from mdteleop.stations import fill_inbox
 
@@ -288,10 +288,13 @@ def new_op_map(n_cells: int, k_init_n_per_m: float | np.ndarray) -> np.ndarray:
     return m
 
 
+# the initial OP state, built once and copied for every station or trial
+_OP_STATE0 = make_record(OP_STATE, plane_seq=-1.0, tele_seq=-1.0, video_seq=-1.0, echo_seq=-1.0, hist_head=-1,
+                         cell=0)
+
+
 def new_op_state() -> np.ndarray:
-    # one make_record call, not st[0][name] = value per field (~0.4 µs each from Python)
-    return make_record(OP_STATE, plane_seq=-1.0, tele_seq=-1.0, video_seq=-1.0, echo_seq=-1.0, hist_head=-1,
-                       cell=0)
+    return copy_record(_OP_STATE0)
 
 
 def history_length(p: np.ndarray, max_delay_s: float = 4.0) -> int:

@@ -37,7 +37,7 @@ from mdteleop.core.estimation import (
 )
 from mdteleop.core.geometry import fit_plane, plane_basis, plane_coords_in
 from mdteleop.core.model import cell_index
-from mdteleop.core.records import make_record
+from mdteleop.core.records import copy_record, make_record
 from mdteleop.core.ring import ring_next
 from mdteleop.core.slave import slave_force
 from mdteleop.stations import fill_inbox
@@ -481,10 +481,13 @@ def top_step(
 _E_Z = dict(zip(("e1x", "e1y", "e1z", "e2x", "e2y", "e2z"), plane_basis(0.0, 0.0, 1.0)))
 
 
+# the initial TOP state, built once and copied for every station or trial
+_TOP_STATE0 = make_record(TOP_STATE, _E_Z, cmd_seq=-1.0, fit_head=-1, t_refresh_s=0.0, armed=1,
+                          t_cmd_recv_s=-np.inf)
+
+
 def new_top_state() -> np.ndarray:
-    # one make_record call, not st[0][name] = value per field (~0.4 µs each from Python)
-    return make_record(TOP_STATE, _E_Z, cmd_seq=-1.0, fit_head=-1, t_refresh_s=0.0, armed=1,
-                       t_cmd_recv_s=-np.inf)
+    return copy_record(_TOP_STATE0)
 
 
 def new_cells(n_cells: int, reported_k_n_per_m: np.ndarray | None = None) -> np.ndarray:

@@ -105,7 +105,9 @@ def _save(fig: Figure, out_dir, stem: str, formats: tuple[str, ...] = FORMATS) -
     FigureCanvasAgg(fig)
     for path in paths:
         if path.suffix == ".png":
-            fig.savefig(path, dpi=150)
+            # zlib level 1: the same pixels, 5x faster to encode than the default 6 (the
+            # Experiment-A figure's PNG spent ~0.17 s in zlib; the file is ~30 % larger)
+            fig.savefig(path, dpi=150, pil_kwargs={"compress_level": 1})
             # a figure with a layout engine (the study's): an SVG saved next keeps the
             # layout this draw computed, solved once
             fig.set_layout_engine("none")
@@ -133,6 +135,13 @@ def _fixed_layout(fig: Figure, *, left: float, right: float, bottom: float, top:
                         top=1.0 - top / height, wspace=wgap / axes_w, hspace=hgap / axes_h)
     if suptitle is not None:
         fig.suptitle(suptitle, y=1.0 - 0.08 / height)
+
+
+_TITLE_Y = 1.0
+"""Axes titles at the top edge of their axes (plus matplotlib's pad), where matplotlib puts
+them when no tick label is above the axes, as in every figure here: given explicitly, the
+draw does not measure every axis' ticks to check (a third of the Experiment-A figure's
+draw)."""
 
 
 def _delay_label(delay_s: float) -> str:
@@ -166,11 +175,12 @@ def figure_experiment_a(df_a: pd.DataFrame, out_dir, stem: str = FIGURE_A,
                             label=f"{velocity * 1e2:g} cm/s")
             ax.axhline(0.0, color="0.6", lw=0.8, zorder=0)
             ax.set_ylabel(ylabel)
-            ax.set_title(f"{title}, {_delay_label(delay)}")
+            ax.set_title(f"{title}, {_delay_label(delay)}", y=_TITLE_Y)
             ax.grid(alpha=0.3)
-            ax.set_xticks([x * 1e2 for x in limits])
             if row == len(delays) - 1:
                 ax.set_xlabel("shift limit [cm] (0 = MMT)")
+    # the axes share x, so one call sets the ticks of all (each call updates every sibling)
+    axes[0][0].set_xticks([x * 1e2 for x in limits])
     axes[0][0].legend(title="target velocity", fontsize="small")
     _fixed_layout(fig, left=0.8, right=0.12, bottom=0.55, top=0.65, wgap=0.85, hgap=0.4,
                   suptitle="Experiment A: objective counterparts of Fig. 6 (mean ± SD), "
@@ -206,7 +216,7 @@ def figure_compromise(
     ax.plot([], [], ls="--", color="0.3", label="paper's compromise")
     ax.set_xlabel("shift limit [cm] (0 = MMT)")
     ax.set_ylabel("mean perceptual cost [threshold units]")
-    ax.set_title(f"Experiment A: compromise under the perceptual cost model, {METHOD_LABELS[method]}")
+    ax.set_title(f"Experiment A: compromise under the perceptual cost model, {METHOD_LABELS[method]}", y=_TITLE_Y)
     ax.grid(alpha=0.3)
     ax.legend(fontsize="small")
     _fixed_layout(fig, left=0.8, right=0.12, bottom=0.55, top=0.35)
@@ -265,7 +275,7 @@ def figure_experiment_b(
         ax.set_xticks(x, [f"{d * 1e3:g} ms" for d in delays])
         ax.set_xlabel("round-trip delay")
         ax.set_ylabel(ylabel)
-        ax.set_title(title)
+        ax.set_title(title, y=_TITLE_Y)
         ax.grid(axis="y", alpha=0.3)
         ax.legend(fontsize="small")
     _fixed_layout(fig, left=0.8, right=0.12, bottom=0.55, top=0.65, wgap=0.85, hgap=0.75,

@@ -73,6 +73,7 @@ WORLD_STATE = np.dtype([
     ("xd_x", "f8"), ("xd_y", "f8"), ("xd_z", "f8"), ("vd_x", "f8"), ("vd_y", "f8"), ("vd_z", "f8"),
     ("xm_x", "f8"), ("xm_y", "f8"), ("xm_z", "f8"), ("vm_x", "f8"), ("vm_y", "f8"), ("vm_z", "f8"),
     ("cam_next", "f8"), ("cam_frame", "i8"), ("cam_head", "i8"), ("cam_count", "i8"),
+    ("xq_x", "f8"), ("xq_y", "f8"), ("xq_z", "f8"),  # device position xm_* was quantised from (NaN: none yet)
 ])
 
 # The smallest normal double [-]. A device velocity below it is set to zero: when the quantised
@@ -99,7 +100,8 @@ def new_world_state(p: np.ndarray, slave_x0: tuple[float, float, float]) -> np.n
     x0, y0, z0 = q["dev_x0"], q["dev_y0"], q["dev_z0"]
     # one make_record call, not st[0][name] = value per field (~0.4 µs each from Python)
     return make_record(WORLD_STATE, xs_x=slave_x0[0], xs_y=slave_x0[1], xs_z=slave_x0[2],
-                       xd_x=x0, xd_y=y0, xd_z=z0, xm_x=x0, xm_y=y0, xm_z=z0, cam_head=-1)
+                       xd_x=x0, xd_y=y0, xd_z=z0, xm_x=x0, xm_y=y0, xm_z=z0, cam_head=-1,
+                       xq_x=math.nan, xq_y=math.nan, xq_z=math.nan)
 
 
 def default_sensor_geometry(tilt_rad: float = 0.17, spread_m: float = 0.03, up_m: float = 0.02) -> np.ndarray:
@@ -289,15 +291,28 @@ def device_integrate(s, q, fmx: float, fmy: float, fmz: float, fhx: float, fhy: 
     res = q.dev_resolution_m
     px, py, pz = s.xm_x, s.xm_y, s.xm_z
     if res > 0.0:
-        s.xm_x = math.floor(s.xd_x / res + 0.5) * res
-        s.xm_y = math.floor(s.xd_y / res + 0.5) * res
-        s.xm_z = math.floor(s.xd_z / res + 0.5) * res
+        # the reading of an axis changes only when the device moved along it: an axis at rest
+        # (one the hand does not push) costs no division (xq_*: what was last quantised;
+        # equal positions quantise to the same reading, -0.0 and 0.0 included)
+        if s.xd_x != s.xq_x:
+            s.xm_x = math.floor(s.xd_x / res + 0.5) * res
+            s.xq_x = s.xd_x
+        if s.xd_y != s.xq_y:
+            s.xm_y = math.floor(s.xd_y / res + 0.5) * res
+            s.xq_y = s.xd_y
+        if s.xd_z != s.xq_z:
+            s.xm_z = math.floor(s.xd_z / res + 0.5) * res
+            s.xq_z = s.xd_z
     else:
         s.xm_x, s.xm_y, s.xm_z = s.xd_x, s.xd_y, s.xd_z
     a = q.dev_vel_alpha
-    s.vm_x += a * ((s.xm_x - px) / dt - s.vm_x)
-    s.vm_y += a * ((s.xm_y - py) / dt - s.vm_y)
-    s.vm_z += a * ((s.xm_z - pz) / dt - s.vm_z)
+    # finite-difference velocity; a reading that did not change differs by 0, and 0 / dt is 0
+    # (the division skipped gives the same sum: vm is never -0.0, so vm + a (0 - vm) is the
+    # same whether the difference was +0.0 or -0.0)
+    dx, dy, dz = s.xm_x - px, s.xm_y - py, s.xm_z - pz
+    s.vm_x += a * ((dx / dt if dx != 0.0 else 0.0) - s.vm_x)
+    s.vm_y += a * ((dy / dt if dy != 0.0 else 0.0) - s.vm_y)
+    s.vm_z += a * ((dz / dt if dz != 0.0 else 0.0) - s.vm_z)
     if abs(s.vm_x) < FLOAT_MIN:  # a subnormal is zero (FLOAT_MIN)
         s.vm_x = 0.0
     if abs(s.vm_y) < FLOAT_MIN:

@@ -106,7 +106,7 @@ def _save(fig: Figure, out_dir, stem: str, formats: tuple[str, ...] = FORMATS) -
     for path in paths:
         if path.suffix == ".png":
             # zlib level 1: the same pixels, 5x faster to encode than the default 6 (the
-            # Experiment-A figure's PNG spent ~0.17 s in zlib; the file is ~30 % larger)
+            # Experiment-A figure's PNG spent ~0.17 s in zlib; the files are 12-15 % larger)
             fig.savefig(path, dpi=150, pil_kwargs={"compress_level": 1})
             # a figure with a layout engine (the study's): an SVG saved next keeps the
             # layout this draw computed, solved once

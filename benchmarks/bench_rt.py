@@ -27,6 +27,7 @@ stall would be as long as the stall in ticks), and the CPU each process and log 
 took during the run (sampled from ``/proc`` on Linux).
 
     python benchmarks/bench_rt.py [--seconds 3] [--realtime] [--disable-gc] [--log-rate 1000]
+                                  [--only TEXT] [--rates 1000,4000]
     python benchmarks/bench_rt.py --processes 60 [--rate 4000]
 
 ``--realtime`` asks for SCHED_FIFO (needs CAP_SYS_NICE / an rtprio limit); figures from a
@@ -371,13 +372,21 @@ def main() -> None:
                     help="run top, relay and op as processes for one trial of SECONDS instead")
     ap.add_argument("--rate", type=float, default=RATE_4KHZ, help="control rate of --processes [Hz]")
     ap.add_argument("--only", default=None, help="run only the loop cases whose name contains this text")
+    ap.add_argument("--rates", default="1000,4000", help="loop cases' rates, comma-separated, each 1000 or 4000 [Hz]")
     a = ap.parse_args()
     if a.processes is not None:
         bench_processes(a.processes, a.rate)
         return
+    try:
+        rates = [float(r) for r in a.rates.split(",")]
+    except ValueError:
+        ap.error(f"--rates {a.rates!r} is not a comma-separated list of rates")
+    bad = [r for r in rates if r not in (RATE_1KHZ, RATE_4KHZ)]
+    if bad:
+        ap.error(f"--rates {a.rates!r}: {bad[0]:g} Hz is not one of {RATE_1KHZ:g}, {RATE_4KHZ:g}")
     _Logged.log_rate_hz = a.log_rate
     warm_up_stations(Scenario(), op=True, top=True)
-    for rate in (RATE_1KHZ, RATE_4KHZ):
+    for rate in rates:
         for name in CASES:
             if a.only is not None and a.only not in name:
                 continue

@@ -58,6 +58,7 @@ MAGIC = b"MD"
 
 HEADER = struct.Struct("<2sBBBBHIQ")  # magic, version, kind, flags, role, reserved, session, counter
 HEADER_LEN = HEADER.size  # 20
+_HEADER_UNPACK_FROM = HEADER.unpack_from
 NONCE_OFFSET = 8  # header[8:20] (session id || counter) is the 12-byte AEAD nonce
 TAG_LEN = 16
 OVERHEAD = HEADER_LEN + TAG_LEN  # 36
@@ -744,15 +745,16 @@ _F64 = [struct.Struct(f"<{n}d") for n in range(MSG_LEN)]  # n little-endian floa
 _FIELDS_PACK = struct.Struct(f"<{MSG_LEN - 1}d").pack  # a row's fields 1..MSG_LEN-1
 _ROW_HEAD_PACK = ROW_HEAD.pack
 _COUNT = [bytes((n,)) for n in range(MAX_ROWS + 1)]  # the DATA payload's row-count byte
+_isfinite = math.isfinite
 
 
 def _encode_row(vals: list[float], i: int) -> bytes:
     """Wire form of one row given as its MSG_LEN Python floats (``row.tolist()``)."""
-    if not all(map(math.isfinite, vals)):
+    if not _isfinite(sum(vals)) and not all(map(_isfinite, vals)):  # see decode_rows
         j = next(j for j, v in enumerate(vals) if not math.isfinite(v))
         raise ValueError(f"row {i} field {j} is {vals[j]}: non-finite values are not sent")
     t = vals[F_TYPE]
-    if t != int(t) or int(t) not in MESSAGE_CLASSES:
+    if t not in MESSAGE_CLASSES:  # an integral float equals (and hashes as) its int key; 1.5 is no key
         raise ValueError(f"row {i} has unknown message type {t}")
     seq = vals[F_SEQ]
     if seq < 0 or seq != int(seq) or seq >= 2**53:
@@ -827,7 +829,9 @@ def decode_rows(payload: bytes) -> np.ndarray:
         if end > size:
             raise _malformed(f"DATA: row {i} fields truncated at byte {size}")
         vals = _F64[n].unpack_from(payload, off)
-        if not all(map(math.isfinite, vals)):
+        # a finite sum means every value is finite (a NaN or an infinity makes it non-finite);
+        # only a non-finite one (or an overflowing sum of finite values) needs the check by value
+        if not _isfinite(sum(vals)) and not all(map(_isfinite, vals)):
             j = next(j for j, v in enumerate(vals) if not math.isfinite(v)) + 1
             raise _malformed(f"DATA: row {i} field {j} is non-finite ({vals[j - 1]})")
         seq = vals[0]
@@ -950,7 +954,7 @@ class ReplayWindow:
     ``size - 1`` below the highest accepted one are refused as too old.
     """
 
-    __slots__ = ("size", "highest", "bits")
+    __slots__ = ("size", "highest", "bits", "_mask")
 
     def __init__(self, size: int = REPLAY_WINDOW) -> None:
         if size < 64:
@@ -958,6 +962,7 @@ class ReplayWindow:
         self.size = size
         self.highest = -1
         self.bits = 0  # bit i set: counter (highest - i) was accepted
+        self._mask = (1 << size) - 1  # made once: a 1024-bit integer per commit otherwise
 
     def check(self, counter: int) -> str | None:
         """None if ``counter`` is new, else a one-line reason."""
@@ -973,7 +978,7 @@ class ReplayWindow:
     def commit(self, counter: int) -> None:
         if counter > self.highest:
             shift = counter - self.highest
-            self.bits = ((self.bits << shift) | 1) & ((1 << self.size) - 1) if shift < self.size else 1
+            self.bits = ((self.bits << shift) | 1) & self._mask if shift < self.size else 1
             self.highest = counter
         else:
             self.bits |= 1 << (self.highest - counter)
@@ -1028,7 +1033,14 @@ class Opener:
         the reason it is now a replay (another copy was committed since it was verified)."""
         sess = self._sessions.get(pkt.session_id)
         if sess is not None:
-            why = sess.window.check(pkt.counter)
+            w = sess.window
+            c = pkt.counter
+            if c > w.highest:  # the usual case (the newest datagram of its session): one method call
+                w.commit(c)
+                self._use += 1
+                sess.last_used = self._use
+                return None
+            why = w.check(c)
             if why is not None:
                 return f"session {pkt.session_id:08x}: {why}"
         self._commit(pkt.session_id, pkt.counter)
@@ -1051,13 +1063,40 @@ class Opener:
     def _open(self, datagram: bytes, commit: bool = True) -> Packet:
         if not isinstance(datagram, (bytes, bytearray, memoryview)):
             raise _malformed(f"datagram of type {type(datagram).__name__} is not bytes")
-        data = bytes(datagram)
-        n = len(data)
+        # a memoryview (the endpoint's receive buffer): the AEAD reads the header, nonce and
+        # ciphertext through views of it, no copy of the datagram is made; what it returns
+        # (the plaintext) is new bytes, so nothing parsed refers to the reused buffer
+        data = datagram if type(datagram) is memoryview else memoryview(datagram)
+        if data.itemsize != 1 or not data.c_contiguous:  # byte offsets below: one flat byte view
+            data = memoryview(data.tobytes())
+        n = data.nbytes
         if n > MAX_DATAGRAM:
             raise DecodeError("too_big", f"datagram of {n} bytes exceeds {MAX_DATAGRAM}")
         if n < OVERHEAD:
             raise _malformed(f"datagram of {n} bytes is shorter than the {OVERHEAD}-byte header and tag")
-        magic, version, kind, flags, role, reserved, session, counter = HEADER.unpack_from(data, 0)
+        magic, version, kind, flags, role, reserved, session, counter = _HEADER_UNPACK_FROM(data, 0)
+        if (magic != MAGIC or version != PROTOCOL_VERSION or kind not in KIND_NAMES or flags & ~FLAGS_KNOWN
+                or role != self.peer_role or reserved != 0):
+            self._header_error(magic, version, kind, flags, role, reserved)  # raises the first check that fails
+        sess = self._sessions.get(session)
+        if sess is not None:
+            w = sess.window
+            if counter <= w.highest:  # newer than everything: new (the usual case, no call)
+                why = w.check(counter)
+                if why is not None:
+                    raise DecodeError("replay", f"session {session:08x}: {why}")
+        try:
+            payload = self._aead.decrypt(data[NONCE_OFFSET:HEADER_LEN], data[HEADER_LEN:], data[:HEADER_LEN])
+        except InvalidTag:
+            raise DecodeError("bad_tag", f"authentication tag of {KIND_NAMES[kind]} datagram (session {session:08x}, "
+                              f"counter {counter}) does not verify") from None
+        body = Data(decode_rows(payload)) if kind == DATA else decode_body(kind, payload)
+        if commit:
+            self._commit(session, counter)
+        return Packet(kind, flags, role, session, counter, body, n)
+
+    def _header_error(self, magic: bytes, version: int, kind: int, flags: int, role: int, reserved: int) -> None:
+        """Raise the :class:`DecodeError` of a header that failed a check (in the order checked)."""
         if magic != MAGIC:
             raise _malformed(f"bad magic {magic!r}")
         if version != PROTOCOL_VERSION:
@@ -1068,23 +1107,7 @@ class Opener:
             raise _malformed(f"unknown flag bits 0x{flags & ~FLAGS_KNOWN:02x}")
         if role != self.peer_role:
             raise _malformed(f"sender role {ROLE_NAMES.get(role, role)} is not the expected peer {ROLE_NAMES[self.peer_role]}")
-        if reserved != 0:
-            raise _malformed(f"reserved header field is {reserved}, expected 0")
-        sess = self._sessions.get(session)
-        if sess is not None:
-            why = sess.window.check(counter)
-            if why is not None:
-                raise DecodeError("replay", f"session {session:08x}: {why}")
-        header = data[:HEADER_LEN]
-        try:
-            payload = self._aead.decrypt(header[NONCE_OFFSET:], data[HEADER_LEN:], header)
-        except InvalidTag:
-            raise DecodeError("bad_tag", f"authentication tag of {KIND_NAMES[kind]} datagram (session {session:08x}, "
-                              f"counter {counter}) does not verify") from None
-        body = decode_body(kind, payload)
-        if commit:
-            self._commit(session, counter)
-        return Packet(kind, flags, role, session, counter, body, n)
+        raise _malformed(f"reserved header field is {reserved}, expected 0")
 
     def _commit(self, session: int, counter: int) -> None:
         self._use += 1

@@ -147,7 +147,7 @@ class UdpEndpoint:
         self.counters = EndpointCounters()
         self.last_errors: list[str] = []
         self._buf = bytearray(65536)
-        self._view = memoryview(self._buf)  # slicing it copies the datagram once (a bytearray slice copies twice)
+        self._view = memoryview(self._buf)  # the opener reads a datagram through a slice of it (no copy)
         self._closed = False
 
     @property
@@ -199,7 +199,10 @@ class UdpEndpoint:
 
     def send_rows(self, rows: np.ndarray, addr: Address | None = None, flags: int = 0) -> int:
         """Send message rows (shape (n, MSG_LEN) or (MSG_LEN,)) in as few DATA datagrams as the limits allow; returns datagrams sent."""
-        return sum(self.send_datagram(d, addr) for d in self.sealer.seal_rows(rows, flags))
+        dgrams = self.sealer.seal_rows(rows, flags)
+        if len(dgrams) == 1:  # the usual tick: no generator
+            return int(self.send_datagram(dgrams[0], addr))
+        return sum(self.send_datagram(d, addr) for d in dgrams)
 
     def send_frame(self, frame_id: int, frame: bytes, addr: Address | None = None) -> int:
         """Send one video frame payload as VIDEO chunks; returns datagrams sent."""
@@ -233,7 +236,7 @@ class UdpEndpoint:
                 self._reject(DecodeError("too_big", f"datagram of {n} bytes exceeds {MAX_DATAGRAM}"), addr)
                 continue
             try:
-                pkt = open_(bytes(view[:n]), commit=commit)
+                pkt = open_(view[:n], commit=commit)  # parsed into new objects: the buffer is reused
             except DecodeError as e:
                 self._reject(e, addr)
                 continue

@@ -137,6 +137,7 @@ class OpRuntime:
         self.sc = sc
         self.dt_s = sc.dt_s
         self.device = device if device is not None else SimulatedDevice(sc)
+        self._sim_device = isinstance(self.device, SimulatedDevice)  # checked once, not per tick
         pr = R.build_params(sc)
         if abs(float(pr["op"][0]["f_max_n"]) - self.device.max_force_n) > 1e-9 * self.device.max_force_n:
             raise ValueError(f"device maximum force {self.device.max_force_n:g} N differs from the scenario's "
@@ -351,16 +352,17 @@ class OpRuntime:
             if changed:
                 rows = rows[:0]
             else:
-                if M.MSG_COMMAND in rows[:, M.F_TYPE].tolist():  # a TOP never sends commands: dropped
+                types = rows[:, M.F_TYPE].tolist()  # once: the checks below read it as a list
+                if M.MSG_COMMAND in types:  # a TOP never sends commands: dropped
                     rows = rows[rows[:, M.F_TYPE] != M.MSG_COMMAND]
-                self.tally.add_rows(rows)
-                self.model.add_rows(rows)
+                    types = rows[:, M.F_TYPE].tolist()
+                self.tally.add_rows(rows, types)
+                self.model.add_rows(rows, types)
                 if self.log is not None:
                     decim = k % self.log_every == 0
-                    for r in rows:
-                        typ = int(r[M.F_TYPE])
+                    for i, typ in enumerate(types):
                         if decim or typ == M.MSG_STIFFNESS or typ == M.MSG_PLANE:
-                            self.log.write_row(r)
+                            self.log.write_row(rows[i])
         con = self.console
         if con is not None:
             con.poll()
@@ -405,7 +407,7 @@ class OpRuntime:
             con.publish_runtime(self, k, t_s, t_trial, x, v, f, s, rows, ib.frames)
 
         if started and self.phase in (PH_RUNNING, PH_SETTLING):
-            op_state = self.device.operator_state if isinstance(self.device, SimulatedDevice) else None
+            op_state = self.device.operator_state if self._sim_device else None
             self.recorder.add(t_trial, x, v, f, self.station.st, op_state)
 
         self._supervise(t_s, s, stale, status)

@@ -193,9 +193,12 @@ class LinkTally:
     model: StreamCounter = field(default_factory=StreamCounter)
     video: StreamCounter = field(default_factory=StreamCounter)
 
-    def add_rows(self, rows: np.ndarray) -> None:
-        # two plain-Python columns: indexing numpy rows one by one costs microseconds per tick
-        for t, seq in zip(rows[:, M.F_TYPE].tolist(), rows[:, M.F_SEQ].tolist()):
+    def add_rows(self, rows: np.ndarray, types: list[float] | None = None) -> None:
+        """Count received rows; ``types`` their ``F_TYPE`` column as a list, if the caller has it."""
+        # plain-Python columns: indexing numpy rows one by one costs microseconds per tick
+        if types is None:
+            types = rows[:, M.F_TYPE].tolist()
+        for t, seq in zip(types, rows[:, M.F_SEQ].tolist()):
             if t == M.MSG_TELEMETRY:
                 self.telemetry.add(seq)
             elif t == M.MSG_STIFFNESS or t == M.MSG_PLANE:
@@ -232,8 +235,9 @@ class ModelTracker:
     def reset_sequences(self) -> None:
         self._seq[:] = -1.0
 
-    def add_rows(self, rows: np.ndarray) -> None:
-        if M.MSG_STIFFNESS not in rows[:, M.F_TYPE].tolist():
+    def add_rows(self, rows: np.ndarray, types: list[float] | None = None) -> None:
+        """Apply the STIFFNESS rows among ``rows``; ``types`` their ``F_TYPE`` column as a list, if known."""
+        if M.MSG_STIFFNESS not in (rows[:, M.F_TYPE].tolist() if types is None else types):
             return  # most ticks: telemetry only (no numpy row indexing)
         n = self.cells.shape[0]
         for r in rows:

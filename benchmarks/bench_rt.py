@@ -24,7 +24,8 @@ trial of that length (a press held until its end), and prints each station's loo
 statistics: missed ticks, step cost, longest gap, shortest interval between ticks and the
 longest burst (consecutive ticks less than half a period apart: a catch-up burst after a
 stall would be as long as the stall in ticks), and the CPU each process and log writer
-took during the run (sampled from ``/proc`` on Linux).
+took during the run (sampled from ``/proc`` on Linux) and their scheduling policies (the
+stations SCHED_FIFO 50, the relay 40, when granted: root or ``CAP_SYS_NICE``/``ulimit -r``).
 
     python benchmarks/bench_rt.py [--seconds 3] [--realtime] [--disable-gc] [--log-rate 1000]
                                   [--only TEXT] [--rates 1000,4000]
@@ -239,6 +240,7 @@ class _CpuSampler:
         self.names: dict[int, str] = {}
         self.first: dict[str, tuple[float, float]] = {}
         self.last: dict[str, tuple[float, float]] = {}
+        self.policy: dict[str, str] = {}  # the scheduling policy and priority of each process while it ran
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
         self._tick = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
@@ -256,6 +258,13 @@ class _CpuSampler:
     def _sample(self) -> None:
         now = time.monotonic()
         for pid, name in list(self.names.items()):
+            try:  # a station gives SCHED_FIFO back when its loop ends: what it had while running counts
+                if os.sched_getscheduler(pid) == os.SCHED_FIFO:
+                    self.policy[name] = f"FIFO {os.sched_getparam(pid).sched_priority}"
+                else:
+                    self.policy.setdefault(name, "normal")
+            except (OSError, AttributeError):
+                pass
             pids = {name: pid}
             try:
                 kids = Path(f"/proc/{pid}/task/{pid}/children").read_text().split()
@@ -355,10 +364,11 @@ def bench_processes(seconds: float, rate_hz: float) -> None:
                   f"{st['lateness_p99_us']:.1f} us, longest gap {st.get('gap_max_ms', float('nan')):.2f} ms, "
                   f"shortest interval {st.get('interval_min_us', float('nan')):.1f} us (period {1e6 / rate_hz:.0f} us), "
                   f"longest burst {st.get('burst_max', 'n/a')}, busy-wait margin at the end "
-                  f"{st.get('spin_us', float('nan')):.1f} us")
+                  f"{st.get('spin_us', float('nan')):.1f} us, SCHED_FIFO {'yes' if st.get('realtime') else 'no'}")
         # what the processes took of the machine while the trial ran (a 2-core machine has 200 %)
         print("  CPU [% of one core]: " + ", ".join(f"{n} {100.0 * v:.1f}" for n, v in sorted(shares.items()))
               + f"; sum {100.0 * sum(shares.values()):.1f} of {100 * (os.cpu_count() or 1)}")
+        print("  scheduling (main threads): " + ", ".join(f"{n} {v}" for n, v in sorted(cpu.policy.items())))
 
 
 def main() -> None:

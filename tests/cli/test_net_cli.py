@@ -86,6 +86,19 @@ def test_bad_input_is_one_line_exit_2(key, args, needle):
         assert after == policy
 
 
+def test_relay_asks_for_a_priority_below_the_stations(monkeypatch):
+    """On one machine a station's wake-up must preempt the relay (equal FIFO priorities do not)."""
+    from mdteleop.net.relay import RELAY_PRIORITY
+    from mdteleop.rt import loop
+
+    asked = []
+    monkeypatch.setattr(loop, "try_realtime", lambda priority=loop.STATION_PRIORITY: asked.append(priority))
+    # a bad --loss is refused by the relay itself, after it asked for its scheduling
+    one_line_error(runner.invoke(app, ["relay", "--listen", "127.0.0.1:0", "--to", "127.0.0.1:9", "--loss", "1.5"]), "loss")
+    assert asked == [RELAY_PRIORITY]
+    assert 0 < RELAY_PRIORITY < loop.STATION_PRIORITY
+
+
 def test_missing_vendor_library_is_bad_input(key, monkeypatch):
     import sys
 

@@ -630,11 +630,12 @@ def relay_cmd(
     if realtime:
         import warnings
 
+        from mdteleop.net.relay import RELAY_PRIORITY
         from mdteleop.rt.loop import try_realtime
 
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always", RuntimeWarning)
-            prev_sched = try_realtime()
+            prev_sched = try_realtime(RELAY_PRIORITY)  # below the stations: see RELAY_PRIORITY
         for w in caught:
             typer.echo(f"relay: warning: {w.message}", err=True)
     old = signal.signal(signal.SIGTERM, _term)

@@ -34,6 +34,12 @@ from mdteleop.net.udp import Address, parse_hostport
 MAX_UDP = 65535
 RELEASE_SLACK_S = 250e-6  # [s] default lateness allowed to a release (one 4 kHz period), see Relay
 MAX_RELEASE_SLACK_S = 1e-3  # [s] its bound: small against any delay worth emulating, one 1 kHz tick
+# SCHED_FIFO priority ``mdteleop relay`` asks for: below the stations' (``rt.loop.STATION_PRIORITY``,
+# 50). Equal FIFO priorities never preempt each other, so with OP, TOP and relay on one two-core
+# machine a station whose deadline came waited for the relay's wake-up (or the other station's tick)
+# to end; one step lower, a station's wake-up preempts the relay, which still preempts everything
+# not real-time (the log writers, other jobs) and so keeps its release times under load.
+RELAY_PRIORITY = 40
 
 
 @dataclass(frozen=True)

@@ -55,6 +55,7 @@ import numpy as np
 
 RATE_1KHZ = 1000.0
 RATE_4KHZ = 4000.0
+STATION_PRIORITY = 50  # SCHED_FIFO priority of the stations' loops (the relay's is below: net.relay.RELAY_PRIORITY)
 RUNTIME_RATES_HZ = (RATE_1KHZ, RATE_4KHZ)  # the rates the real-time runtime is built and measured for [Hz]
 
 
@@ -72,7 +73,7 @@ def _warn_once(message: str) -> None:
         warnings.warn(message, RuntimeWarning, stacklevel=3)
 
 
-def try_realtime(priority: int = 50) -> tuple[int, int] | None:
+def try_realtime(priority: int = STATION_PRIORITY) -> tuple[int, int] | None:
     """Switch the calling thread to SCHED_FIFO at ``priority``; returns the previous (policy, priority) or None.
 
     None means the request was refused or is unsupported; a ``RuntimeWarning`` says why
@@ -236,7 +237,7 @@ class RtLoop:
         spin_s: float | None = None,
         late_tolerance: float = 0.5,
         realtime: bool = False,
-        priority: int = 50,
+        priority: int = STATION_PRIORITY,
         stats_window: int = 1 << 20,
         disable_gc: bool = False,
     ) -> None:

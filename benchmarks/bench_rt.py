@@ -29,7 +29,7 @@ stations SCHED_FIFO 50, the relay 40, when granted: root or ``CAP_SYS_NICE``/``u
 
     python benchmarks/bench_rt.py [--seconds 3] [--realtime] [--disable-gc] [--log-rate 1000]
                                   [--only TEXT] [--rates 1000,4000]
-    python benchmarks/bench_rt.py --processes 60 [--rate 4000]
+    python benchmarks/bench_rt.py --processes 60 [--rate 4000] [--pin]
 
 ``--realtime`` asks for SCHED_FIFO (needs CAP_SYS_NICE / an rtprio limit); figures from a
 shared or virtual machine include its scheduler stalls.
@@ -291,9 +291,10 @@ class _CpuSampler:
                 if self.last[n][0] - t0 > 1.0}
 
 
-def bench_processes(seconds: float, rate_hz: float) -> None:
+def bench_processes(seconds: float, rate_hz: float, pin: bool = False) -> None:
     """``mdteleop top``, ``relay`` and ``op`` as three processes at ``rate_hz`` for one trial of
-    ``seconds``, with MCAP logs; prints each station's loop statistics."""
+    ``seconds``, with MCAP logs; prints each station's loop statistics. ``pin``: the OP (with its
+    log writer) on the first CPU, the TOP (with its writer) on the second, the relay on either."""
     from mdteleop.net.mcaplog import read_mcap
     from mdteleop.net.protocol import keygen
 
@@ -306,8 +307,15 @@ def bench_processes(seconds: float, rate_hz: float) -> None:
         common = ["--key", str(d / "psk.key"), "--rate", f"{rate_hz:g}", "--config", str(d / "long.toml")]
         procs = []
 
+        cpus = sorted(os.sched_getaffinity(0)) if pin and hasattr(os, "sched_getaffinity") else []
+        if pin and len(cpus) < 2:
+            raise SystemExit(f"--pin needs two CPUs, this process may use {len(cpus)}")
+        where = {"op": cpus[:1], "top": cpus[1:2]} if pin else {}
+
         def start(name: str, *args: str) -> subprocess.Popen:
+            cpu_set = where.get(name)
             p = subprocess.Popen(cli + list(args), stdout=subprocess.DEVNULL, stderr=open(d / f"{name}.err", "wb"),  # noqa: SIM115
+                                 preexec_fn=(lambda: os.sched_setaffinity(0, cpu_set)) if cpu_set else None,
                                  stdin=subprocess.DEVNULL, env=dict(os.environ, PYTHONUNBUFFERED="1"))
             procs.append(p)
             return p
@@ -381,11 +389,12 @@ def main() -> None:
     ap.add_argument("--processes", type=float, default=None, metavar="SECONDS",
                     help="run top, relay and op as processes for one trial of SECONDS instead")
     ap.add_argument("--rate", type=float, default=RATE_4KHZ, help="control rate of --processes [Hz]")
+    ap.add_argument("--pin", action="store_true", help="--processes: OP on the first CPU, TOP on the second")
     ap.add_argument("--only", default=None, help="run only the loop cases whose name contains this text")
     ap.add_argument("--rates", default="1000,4000", help="loop cases' rates, comma-separated, each 1000 or 4000 [Hz]")
     a = ap.parse_args()
     if a.processes is not None:
-        bench_processes(a.processes, a.rate)
+        bench_processes(a.processes, a.rate, a.pin)
         return
     try:
         rates = [float(r) for r in a.rates.split(",")]

@@ -24,10 +24,12 @@ trial of that length (a press held until its end), and prints each station's loo
 statistics: missed ticks, step cost, longest gap, shortest interval between ticks and the
 longest burst (consecutive ticks less than half a period apart: a catch-up burst after a
 stall would be as long as the stall in ticks), and the CPU each process and log writer
-took during the run (sampled from ``/proc`` on Linux).
+took during the run (sampled from ``/proc`` on Linux) and their scheduling policies (the
+stations SCHED_FIFO 50, the relay 40, when granted: root or ``CAP_SYS_NICE``/``ulimit -r``).
 
     python benchmarks/bench_rt.py [--seconds 3] [--realtime] [--disable-gc] [--log-rate 1000]
-    python benchmarks/bench_rt.py --processes 60 [--rate 4000]
+                                  [--only TEXT] [--rates 1000,4000]
+    python benchmarks/bench_rt.py --processes 60 [--rate 4000] [--pin]
 
 ``--realtime`` asks for SCHED_FIFO (needs CAP_SYS_NICE / an rtprio limit); figures from a
 shared or virtual machine include its scheduler stalls.
@@ -238,6 +240,7 @@ class _CpuSampler:
         self.names: dict[int, str] = {}
         self.first: dict[str, tuple[float, float]] = {}
         self.last: dict[str, tuple[float, float]] = {}
+        self.policy: dict[str, str] = {}  # the scheduling policy and priority of each process while it ran
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
         self._tick = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
@@ -255,6 +258,13 @@ class _CpuSampler:
     def _sample(self) -> None:
         now = time.monotonic()
         for pid, name in list(self.names.items()):
+            try:  # a station gives SCHED_FIFO back when its loop ends: what it had while running counts
+                if os.sched_getscheduler(pid) == os.SCHED_FIFO:
+                    self.policy[name] = f"FIFO {os.sched_getparam(pid).sched_priority}"
+                else:
+                    self.policy.setdefault(name, "normal")
+            except (OSError, AttributeError):
+                pass
             pids = {name: pid}
             try:
                 kids = Path(f"/proc/{pid}/task/{pid}/children").read_text().split()
@@ -281,9 +291,10 @@ class _CpuSampler:
                 if self.last[n][0] - t0 > 1.0}
 
 
-def bench_processes(seconds: float, rate_hz: float) -> None:
+def bench_processes(seconds: float, rate_hz: float, pin: bool = False) -> None:
     """``mdteleop top``, ``relay`` and ``op`` as three processes at ``rate_hz`` for one trial of
-    ``seconds``, with MCAP logs; prints each station's loop statistics."""
+    ``seconds``, with MCAP logs; prints each station's loop statistics. ``pin``: the OP (with its
+    log writer) on the first CPU, the TOP (with its writer) on the second, the relay on either."""
     from mdteleop.net.mcaplog import read_mcap
     from mdteleop.net.protocol import keygen
 
@@ -296,8 +307,15 @@ def bench_processes(seconds: float, rate_hz: float) -> None:
         common = ["--key", str(d / "psk.key"), "--rate", f"{rate_hz:g}", "--config", str(d / "long.toml")]
         procs = []
 
+        cpus = sorted(os.sched_getaffinity(0)) if pin and hasattr(os, "sched_getaffinity") else []
+        if pin and len(cpus) < 2:
+            raise SystemExit(f"--pin needs two CPUs, this process may use {len(cpus)}")
+        where = {"op": cpus[:1], "top": cpus[1:2]} if pin else {}
+
         def start(name: str, *args: str) -> subprocess.Popen:
+            cpu_set = where.get(name)
             p = subprocess.Popen(cli + list(args), stdout=subprocess.DEVNULL, stderr=open(d / f"{name}.err", "wb"),  # noqa: SIM115
+                                 preexec_fn=(lambda: os.sched_setaffinity(0, cpu_set)) if cpu_set else None,
                                  stdin=subprocess.DEVNULL, env=dict(os.environ, PYTHONUNBUFFERED="1"))
             procs.append(p)
             return p
@@ -354,10 +372,11 @@ def bench_processes(seconds: float, rate_hz: float) -> None:
                   f"{st['lateness_p99_us']:.1f} us, longest gap {st.get('gap_max_ms', float('nan')):.2f} ms, "
                   f"shortest interval {st.get('interval_min_us', float('nan')):.1f} us (period {1e6 / rate_hz:.0f} us), "
                   f"longest burst {st.get('burst_max', 'n/a')}, busy-wait margin at the end "
-                  f"{st.get('spin_us', float('nan')):.1f} us")
+                  f"{st.get('spin_us', float('nan')):.1f} us, SCHED_FIFO {'yes' if st.get('realtime') else 'no'}")
         # what the processes took of the machine while the trial ran (a 2-core machine has 200 %)
         print("  CPU [% of one core]: " + ", ".join(f"{n} {100.0 * v:.1f}" for n, v in sorted(shares.items()))
               + f"; sum {100.0 * sum(shares.values()):.1f} of {100 * (os.cpu_count() or 1)}")
+        print("  scheduling (main threads): " + ", ".join(f"{n} {v}" for n, v in sorted(cpu.policy.items())))
 
 
 def main() -> None:
@@ -370,14 +389,23 @@ def main() -> None:
     ap.add_argument("--processes", type=float, default=None, metavar="SECONDS",
                     help="run top, relay and op as processes for one trial of SECONDS instead")
     ap.add_argument("--rate", type=float, default=RATE_4KHZ, help="control rate of --processes [Hz]")
+    ap.add_argument("--pin", action="store_true", help="--processes: OP on the first CPU, TOP on the second")
     ap.add_argument("--only", default=None, help="run only the loop cases whose name contains this text")
+    ap.add_argument("--rates", default="1000,4000", help="loop cases' rates, comma-separated, each 1000 or 4000 [Hz]")
     a = ap.parse_args()
     if a.processes is not None:
-        bench_processes(a.processes, a.rate)
+        bench_processes(a.processes, a.rate, a.pin)
         return
+    try:
+        rates = [float(r) for r in a.rates.split(",")]
+    except ValueError:
+        ap.error(f"--rates {a.rates!r} is not a comma-separated list of rates")
+    bad = [r for r in rates if r not in (RATE_1KHZ, RATE_4KHZ)]
+    if bad:
+        ap.error(f"--rates {a.rates!r}: {bad[0]:g} Hz is not one of {RATE_1KHZ:g}, {RATE_4KHZ:g}")
     _Logged.log_rate_hz = a.log_rate
     warm_up_stations(Scenario(), op=True, top=True)
-    for rate in (RATE_1KHZ, RATE_4KHZ):
+    for rate in rates:
         for name in CASES:
             if a.only is not None and a.only not in name:
                 continue

@@ -88,13 +88,26 @@ def _require(df: pd.DataFrame, columns: Sequence[str]) -> None:
         raise ValueError(f"missing column(s) {missing}; have {list(df.columns)}")
 
 
-def _values(data) -> np.ndarray:
-    """Float array of ``data`` without missing values (bools become 0/1)."""
+def _floats(data) -> np.ndarray:
+    """Float array of ``data``, missing values as NaN (bools become 0/1)."""
+    if (isinstance(data, (pd.Series, np.ndarray)) and isinstance(data.dtype, np.dtype)
+            and data.dtype.kind == "f"):
+        # already numbers: the array the conversion below gives, without building a
+        # Series and converting it
+        return np.asarray(data, dtype=float)
     series = pd.Series(data)
     if series.dtype == object:
         series = series.map(lambda v: np.nan if v is None else v)
-    values = pd.to_numeric(series).astype(float).to_numpy()
+    return pd.to_numeric(series).astype(float).to_numpy()
+
+
+def _without_nan(values: np.ndarray) -> np.ndarray:
     return values[~np.isnan(values)]
+
+
+def _values(data) -> np.ndarray:
+    """Float array of ``data`` without missing values (bools become 0/1)."""
+    return _without_nan(_floats(data))
 
 
 def _column(group: pd.DataFrame, column: str) -> np.ndarray:
@@ -210,12 +223,20 @@ def compare_methods(
         raise ValueError(f"{method_col} has values {unknown} besides {list(methods)}")
     a, b = methods
     rows = []
-    for key, group in df.groupby(by, sort=True):
+    # each metric column converted once and each group's rows of a method picked by a
+    # mask: selecting the rows of a trial table per group and metric copied every column
+    # (most of a report's statistics time)
+    grouped = df.groupby(by, sort=True)
+    codes = grouped.ngroup().to_numpy()
+    method = df[method_col].to_numpy()
+    is_a, is_b = method == a, method == b
+    columns = {metric: _floats(df[metric]) for metric in tests}
+    for g, key in enumerate(grouped.size().index):
+        in_group = codes == g
+        of_a, of_b = in_group & is_a, in_group & is_b
         for metric, test in tests.items():
-            x = group.loc[group[method_col] == a, metric]
-            y = group.loc[group[method_col] == b, metric]
-            xs, ys = _values(x), _values(y)
-            result = two_sample_test(x, y, test, equal_var=equal_var)
+            xs, ys = _without_nan(columns[metric][of_a]), _without_nan(columns[metric][of_b])
+            result = two_sample_test(xs, ys, test, equal_var=equal_var)
             rows.append({
                 by: key, "metric": metric,
                 f"n_{a}": len(xs), f"mean_{a}": _mean(xs), f"sd_{a}": _sd(xs),

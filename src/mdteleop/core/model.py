@@ -27,21 +27,19 @@ def new_map(n_cells: int, k_init_n_per_m: float | np.ndarray) -> np.ndarray:
     return m
 
 
+@njit(cache=True, error_model="numpy", inline="always")
+def _axis_cell(u: float, u0: float, cell: float, n: int) -> int:
+    """Cell of coordinate ``u`` [m] along one grid axis of ``n`` cells of ``cell`` [m] from ``u0``, clamped."""
+    # a grid one cell wide (or deep) puts every point in its cell 0 on that axis: no division
+    # (called every tick by the world, the OP and the TOP; most grids are one cell deep)
+    if n <= 1:
+        return 0
+    f = (u - u0) / cell
+    i = 0 if not (f > 0.0) else int(f)
+    return n - 1 if i > n - 1 else i
+
+
 @njit(cache=True, error_model="numpy")
 def cell_index(u1: float, u2: float, u0: float, v0: float, cell_u: float, cell_v: float, nu: int, nv: int) -> int:
     """Flat cell index of plane coordinates (u1, u2) [m], clamped to the grid."""
-    # a grid one cell wide (or deep) puts every point in its cell 0 on that axis: no division
-    # (called every tick by the world, the OP and the TOP; most grids are one cell deep)
-    i = 0
-    if nu > 1:
-        fi = (u1 - u0) / cell_u
-        i = 0 if not (fi > 0.0) else int(fi)
-        if i > nu - 1:
-            i = nu - 1
-    j = 0
-    if nv > 1:
-        fj = (u2 - v0) / cell_v
-        j = 0 if not (fj > 0.0) else int(fj)
-        if j > nv - 1:
-            j = nv - 1
-    return i * nv + j
+    return _axis_cell(u1, u0, cell_u, nu) * nv + _axis_cell(u2, v0, cell_v, nv)

@@ -138,7 +138,7 @@ def _svg_texts(svg: bytes) -> list[str]:
     return sorted(re.findall(r">([^<>]+)</text>", svg.decode()))
 
 
-@pytest.mark.skipif(markdown._usable_cores() < 2 or "fork" not in multiprocessing.get_all_start_methods(),
+@pytest.mark.skipif(markdown.cpu_count() < 2 or "fork" not in multiprocessing.get_all_start_methods(),
                     reason="figures are drawn on forked workers only with fork and two cores")
 def test_figures_drawn_on_workers_equal_those_drawn_here(trials, tmp_path, monkeypatch):
     df_a, df_b = trials

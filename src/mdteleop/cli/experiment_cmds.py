@@ -21,7 +21,7 @@ from typing import Optional
 
 import typer
 
-from mdteleop.experiments import BATCH_SIZE
+from mdteleop.experiments import BATCH_SIZE, cpu_count
 from mdteleop.units import parse_quantity
 
 __all__ = ["experiment_app", "register"]
@@ -77,16 +77,6 @@ MAX_SUBJECTS = 100_000
 MAX_PASSES = 100
 MAX_BATCH = 10_000
 MAX_A_VELOCITY_M_PER_S = 0.5  # target x subject gain x round factor stays within the operator model's 2 m/s
-
-
-def cpu_count() -> int:
-    """CPUs this process may run on."""
-    import os
-
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except (AttributeError, OSError):
-        return max(1, os.cpu_count() or 1)
 
 
 def _workers(workers: Optional[int]) -> Optional[int]:

@@ -18,3 +18,14 @@ BATCH_SIZE = 16
 the parent process ~0.5 ms (pickling, futures, bookkeeping) on the cores the workers need,
 so 16 trials per task keep that below 5 %; the last tasks of a sweep leave a worker idle
 for at most ~50 ms. Results do not depend on it."""
+
+
+def cpu_count() -> int:
+    """CPUs this process may run on (its affinity mask where the platform has one): the bound
+    of ``--workers`` and of the processes that draw a report's figures."""
+    import os
+
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)

@@ -20,6 +20,7 @@ import numpy as np
 import pandas as pd
 
 from mdteleop.config import METHOD_LABELS, METHOD_TITLES
+from mdteleop.experiments import cpu_count
 from mdteleop.experiments.compromise import (
     COMPROMISE_MODELS,
     DEFAULT_COST_MODEL,
@@ -165,13 +166,6 @@ FIGURE_WORKERS = 2
 """Processes that draw a report's figures (at most one per usable core)."""
 
 
-def _usable_cores() -> int:
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except AttributeError:  # not on every platform
-        return max(1, os.cpu_count() or 1)
-
-
 class _Figures:
     """Draws the report's figures in ``directory`` on forked processes while this one
     builds the tables.
@@ -190,7 +184,7 @@ class _Figures:
 
     def __init__(self, directory: Path) -> None:
         self.directory = directory
-        workers = min(FIGURE_WORKERS, _usable_cores())
+        workers = min(FIGURE_WORKERS, cpu_count())
         self._pool = None
         if workers > 1 and "fork" in multiprocessing.get_all_start_methods():
             self._pool = cf.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("fork"))

@@ -42,7 +42,8 @@ def make_record(dtype: np.dtype, values: Mapping[str, float] | None = None, **kw
     if merged and not merged.keys() <= dtype.fields.keys():
         name = next(n for n in merged if n not in dtype.fields)
         raise KeyError(f"unknown field {name!r} for record with fields {', '.join(dtype.names)}")
-    packer = _packer(dtype) if len(merged) * 4 >= len(dtype.names) else None
+    many = len(merged) * 4 >= len(dtype.names)  # a quarter of the fields or more
+    packer = _packer(dtype) if many else None
     if packer is not None:
         # many fields: packed by struct into the record's bytes (~2 µs for 41 fields, half of
         # numpy's tuple assignment); a value struct does not take as the field's type (a float
@@ -54,7 +55,7 @@ def make_record(dtype: np.dtype, values: Mapping[str, float] | None = None, **kw
             pass
     rec = np.frombuffer(bytearray(dtype.itemsize), dtype=dtype)
     if merged:
-        if len(merged) * 4 < len(dtype.names):  # a few fields (state records): one by one, ~0.25 µs each
+        if not many:  # a few fields (state records): one by one, ~0.25 µs each
             for name, value in merged.items():
                 rec[name] = value
         else:  # one assignment of all fields (in field order), each cast as its own assignment would

@@ -17,6 +17,7 @@ from the world's own seeded generator.
 from __future__ import annotations
 
 import math
+import sys
 
 import numpy as np
 from numba import njit
@@ -80,7 +81,7 @@ WORLD_STATE = np.dtype([
 # position stands still, the low-pass filter's ``v + a (0 - v)`` rounds back to ``v`` once v is
 # subnormal (~5e-324), so the velocity never reaches zero, and every multiplication with a
 # subnormal is ~37x slower on common x86 CPUs (it made the simulated trial's loop ~40 % slower).
-FLOAT_MIN = 2.2250738585072014e-308
+FLOAT_MIN = sys.float_info.min
 
 CAM_QUEUE = 64  # frames in flight at least (more when fps x latency needs them)
 CAM_READY = M.MSG_LEN - 1  # column of a queued frame row holding its ready tick

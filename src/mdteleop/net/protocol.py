@@ -1033,14 +1033,7 @@ class Opener:
         the reason it is now a replay (another copy was committed since it was verified)."""
         sess = self._sessions.get(pkt.session_id)
         if sess is not None:
-            w = sess.window
-            c = pkt.counter
-            if c > w.highest:  # the usual case (the newest datagram of its session): one method call
-                w.commit(c)
-                self._use += 1
-                sess.last_used = self._use
-                return None
-            why = w.check(c)
+            why = sess.window.check(pkt.counter)
             if why is not None:
                 return f"session {pkt.session_id:08x}: {why}"
         self._commit(pkt.session_id, pkt.counter)
@@ -1080,11 +1073,9 @@ class Opener:
             self._header_error(magic, version, kind, flags, role, reserved)  # raises the first check that fails
         sess = self._sessions.get(session)
         if sess is not None:
-            w = sess.window
-            if counter <= w.highest:  # newer than everything: new (the usual case, no call)
-                why = w.check(counter)
-                if why is not None:
-                    raise DecodeError("replay", f"session {session:08x}: {why}")
+            why = sess.window.check(counter)
+            if why is not None:
+                raise DecodeError("replay", f"session {session:08x}: {why}")
         try:
             payload = self._aead.decrypt(data[NONCE_OFFSET:HEADER_LEN], data[HEADER_LEN:], data[:HEADER_LEN])
         except InvalidTag:

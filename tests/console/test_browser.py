@@ -152,9 +152,23 @@ def test_drag_lowers_the_master_until_contact_and_the_delayed_scene_shows_it(bro
         video = img[60:560, 10:990]
         assert video.std() > 12 and len(np.unique(video.reshape(-1, 3)[::97], axis=0)) > 50  # a drawn scene, not blank
         assert pg.evaluate("mdt.state.top") == "running"
+        n = _current_trial(pg)
         pg.click("#newtrial")
+        # the next trial runs (this one listed: it touched) before the next test's tab opens
+        assert _current_trial(pg, after=n) == n + 1
     finally:
         pg.context.close()
+
+
+def _current_trial(pg, after=0, timeout_s=90) -> int:
+    """The number of the trial the local console runs (once every earlier trial is listed and
+    the number is above ``after``)."""
+    return pg.wait_for_function("""(after) => {
+        const m = /^trial (\\d+):/.exec(mdt.local && mdt.local.status || "");
+        const t = mdt.local ? mdt.local.trials : [];
+        const last = t.length ? t[t.length - 1].n : 0;
+        return m && +m[1] === last + 1 && +m[1] > after ? +m[1] : null;
+    }""", arg=after, timeout=timeout_s * 1000).json_value()
 
 
 def _press(pg, stop_n=0.3, held=False):
@@ -173,19 +187,22 @@ def test_switching_mmt_to_mdt_dt_starts_a_new_trial_and_lists_both(browser, loca
     try:
         rows = {}
         for method in ("mmt", "mdt-dt"):
-            n = pg.evaluate("mdt.local.trials.length")
             pg.click(f"#seg-method button[data-method={method}]")
             held = method == "mdt-dt"
             if held:  # pressed while the switch ends the trial and the next OP starts: the key is kept
                 pg.keyboard.down("ArrowDown")
             pg.wait_for_function(f"mdt.config && mdt.config.method === '{method}' && mdt.local.settings.method === '{method}'",
                                  timeout=60000)
+            # this trial's number: the console starts a trial once the last one is listed, so the
+            # trial running is the one after the last row (a row of the last test's trial may still
+            # be on its way when this test starts: counting rows would take it for this one's)
+            n = _current_trial(pg)
             _wait_running(pg)
             if not held:
                 time.sleep(0.3)
             _press(pg, held=held)
-            pg.wait_for_function(f"mdt.local.trials.length > {n}", timeout=30000)
-            rows[method] = pg.evaluate("mdt.local.trials[mdt.local.trials.length - 1]")
+            pg.wait_for_function(f"mdt.local.trials.some((t) => t.n === {n})", timeout=30000)
+            rows[method] = pg.evaluate(f"mdt.local.trials.find((t) => t.n === {n})")
         frame = 1 / 30
         mmt, mdt = rows["mmt"], rows["mdt-dt"]
         assert mmt["method"] == "mmt" and mdt["method"] == "mdt-dt"

@@ -47,6 +47,7 @@ from mdteleop.core import messages as M
 from mdteleop.net.link import Link
 from mdteleop.net.mcaplog import McapLogger, RecordChannel
 from mdteleop.net.udp import UdpEndpoint, parse_hostport
+from mdteleop.rt import optick as T
 from mdteleop.rt.common import (
     TOPIC_TRIAL,
     TRIAL_SCHEMA,
@@ -55,9 +56,6 @@ from mdteleop.rt.common import (
     Reporter,
     StopSignals,
     clean_json,
-    finite_limited,
-    finite_rows,
-    finite_vec,
     log_status,
     warm_up_stations,
 )
@@ -66,6 +64,7 @@ from mdteleop.rt.loop import LoopStats
 from mdteleop.rt.session import op_link_config, parse_info
 from mdteleop.rt.trial import LinkTally, ModelTracker, OpRecorder, trial_metrics
 from mdteleop.sim import runner as R
+from mdteleop.sim.sides import OperatorSide
 from mdteleop.stations import op as OPS
 from mdteleop.stations import top as TOPS
 
@@ -87,8 +86,7 @@ OP_TRACE_FIELDS = (
     "delay_est_s", "energy_j", "link_gain", "link_stale", "top_status", "cell_measured", "arm_request",
 )
 
-_IDX = {n: i for i, n in enumerate(OPS.OP_STATE.names)}
-_TRACE_STATE = tuple(_IDX[n] for n in ("xs_x", "xs_y", "xs_z", "fe_n", "sigma_m"))
+assert len(OP_TRACE_FIELDS) == T.N_TRACE
 
 
 class OpRuntime:
@@ -190,6 +188,16 @@ class OpRuntime:
         self.device_faults = 0  # ticks with a non-finite device reading
         self.rows_non_finite = 0  # outgoing rows dropped for NaN/Inf
         self._stats: LoopStats | None = None
+        self._auto_watch = False  # auto re-arm: the TOP is stopped and the link fresh (checked per tick then)
+        self._t0 = math.nan  # t0_s as a float (NaN before the trial), for the compiled tick
+        # the simulated operator's side steps inside the compiled tick; a real device gets a scratch side
+        side = self.device.side if self._sim_device else OperatorSide(sc, np.random.default_rng(0))
+        self._h, arrays = T.make_op_tick(self.station, side, self.tally, self.model, self.recorder, self.f_max_n)
+        self._tick_flags = T.IN_SIM if self._sim_device else 0
+        self._xin, self._ctr, self._out, self._trace_row = arrays.xin, arrays.ctr, arrays.out, arrays.trace
+        self._out1 = self.station.outbox[:1]  # the usual one command, without a slice per tick
+        # a device without a button of its own (the default method) is not asked at every tick
+        self._has_button = type(self.device).arm_pressed is not HapticDevice.arm_pressed
         self._trace: RecordChannel | None = None
         self._log_watch = LogWatch(self.reporter, log)
         if log is not None:
@@ -333,88 +341,125 @@ class OpRuntime:
         self.tally.reset_backward()
 
     def tick(self, t_s: float, k: int) -> bool:
-        """One control tick at station time ``t_s`` [s]; False when the run should end."""
+        """One control tick at station time ``t_s`` [s]; False when the run should end.
+
+        The arithmetic (rows, station, force check, simulated operator, recorder and log
+        rows) is one compiled call (:func:`mdteleop.rt.optick.op_tick`); Python handles the
+        link, and phases and events only when the call's flags say something changed."""
         if self._stop:
             return False
         self.t_s = t_s
         ib = self.link.service(self.clock())
-        changed = False
-        for ev in ib.events:
-            changed |= self._on_link_event(ev, t_s)
+        rows = ib.rows
+        if ib.events:
+            changed = False
+            for ev in ib.events:
+                changed |= self._on_link_event(ev, t_s)
+            if changed:
+                rows = rows[:0]
         if self.phase in (PH_FAILED, PH_ABORTED):
             return False
         if ib.frames and self.log is not None:  # camera images from the TOP: to a live view, if one is attached
             write_image = getattr(self.log, "write_image", None)
             if write_image is not None:
                 self._view_images(ib.frames, write_image)
-        rows = ib.rows
-        if len(rows):
-            if changed:
-                rows = rows[:0]
-            else:
-                types = rows[:, M.F_TYPE].tolist()  # once: the checks below read it as a list
-                if M.MSG_COMMAND in types:  # a TOP never sends commands: dropped
-                    rows = rows[rows[:, M.F_TYPE] != M.MSG_COMMAND]
-                    types = rows[:, M.F_TYPE].tolist()
-                self.tally.add_rows(rows, types)
-                self.model.add_rows(rows, types)
-                if self.log is not None:
-                    decim = k % self.log_every == 0
-                    for i, typ in enumerate(types):
-                        if decim or typ == M.MSG_STIFFNESS or typ == M.MSG_PLANE:
-                            self.log.write_row(rows[i])
         con = self.console
         if con is not None:
             con.poll()
             if con.take_arm():
                 self.request_arm(t_s, "console button")
-        if self.device.arm_pressed():
+        if self._has_button and self.device.arm_pressed():
             self.request_arm(t_s, "device button")
         if self._arm_pending:
             self._arm_tick(t_s)
 
-        x, v = self.device.read()
-        if not (finite_vec(x) and finite_vec(v)):
+        flags = self._tick_flags
+        ph = self.phase
+        if ph == PH_RUNNING or ph == PH_SETTLING:
+            flags |= T.IN_RECORD
+        elif ph == PH_ARMING and not self._arm_pending:
+            flags |= T.IN_MAY_START
+        log = self.log
+        decim = log is not None and k % self.log_every == 0
+        if decim:
+            flags |= T.IN_LOG
+        if not self._sim_device:
+            x, v = self.device.read()
+            self._xin[:] = (x[0], x[1], x[2], v[0], v[1], v[2])
+        r = T.op_tick(self._h, rows, t_s, self._t0, flags)
+        n_out = r & 0xFF
+        if n_out and self.link.established:
+            self.link.send_rows(self._out1 if n_out == 1 else self.station.outbox[:n_out])
+            self.tally.commands_sent += n_out
+        res = r >> T.RES_SHIFT
+        if res or self._fault_active:
+            self._on_flags(t_s, res)
+        started = self.t0_s is not None
+        t_trial = t_s - self._t0 if started else math.nan
+        if not self._sim_device:
+            self._output_external(t_trial if started else 0.0)
+        if con is not None:
+            o = self._out.tolist()
+            con.publish_runtime(self, k, t_s, t_trial, o[T.OUT_XM:T.OUT_XM + 3], o[T.OUT_VM:T.OUT_VM + 3],
+                                (o[T.OUT_FX], o[T.OUT_FY], o[T.OUT_FZ]), self.station.st.item(), rows, ib.frames)
+        if res & T.RES_WATCH:
+            self._supervise(t_s)
+        if self._auto_watch:
+            self._auto_rearm(t_s)
+        if ph != PH_DONE:
+            self._advance(t_s, t_trial, (res & T.RES_DONE) != 0 if self._sim_device else self.device.done)
+        if log is not None:
+            if len(rows) and (decim or res & T.RES_MODEL_ROWS):
+                self._log_rows(rows, decim)
+            if decim:
+                vals = self._trace_row.tolist()
+                vals[2] = self.phase
+                self._trace.write(vals)
+            if t_s >= self._next_state_s:
+                self._next_state_s = t_s + 0.1
+                log.write_json(TOPIC_OP_STATE, self.snapshot())
+                self._log_watch.check(t_s)
+        return self.phase not in PHASES_OVER
+
+    def _on_flags(self, t_s: float, res: int) -> None:
+        """What the compiled tick flagged (rare): a device fault, dropped rows, the trial's start,
+        a full recorder chunk."""
+        if res & T.RES_FAULT:
             self._device_fault(t_s)
         elif self._fault_active:
             self._fault_active = False
             self.reporter.event("device_ok", "device readings finite again", t_s=t_s)
-        f, out = self.station.step(t_s, x, v, rows)
-        f = finite_limited(f, self.f_max_n)
-        out, bad = finite_rows(out)  # a command with NaN is never sent: the TOP's watchdog holds the robot
-        self.rows_non_finite += bad
-        if self.link.established and len(out):
-            self.link.send_rows(out)
-            self.tally.commands_sent += len(out)
-        st = self.station.st[0]
-        s = st.item()
-        stale = int(s[_IDX["link_stale"]])
-        status = int(s[_IDX["top_status"]])
-        display = Display(bool(s[_IDX["video_contact"]]), (s[_IDX["video_x"]], s[_IDX["video_y"]], s[_IDX["video_z"]]),
-                          bool(stale), status)
-
-        started = self.t0_s is not None
-        if not started and self.phase == PH_ARMING and not self._arm_pending and status == TOPS.TOP_RUNNING:
-            self.t0_s = t_s
+        if res & T.RES_BAD_ROWS:
+            self.rows_non_finite = int(self._ctr[T.CTR_BAD_ROWS])
+        if res & T.RES_STARTED:
+            self.t0_s = self._t0 = t_s
             self.phase = PH_RUNNING
             self.device.start(t_s)
-            started = True
             self.reporter.event("trial_start", f"trial started (method {self.sc.op.method}, round trip estimate "
-                                f"{s[_IDX['delay_est_s']] * 1e3:.1f} ms)", t_s=t_s)
-        t_trial = t_s - self.t0_s if started else math.nan
-        self.device.output(t_trial if started else 0.0, f, display)
-        if con is not None:
-            con.publish_runtime(self, k, t_s, t_trial, x, v, f, s, rows, ib.frames)
+                                f"{float(self.station.st[0]['delay_est_s']) * 1e3:.1f} ms)", t_s=t_s)
+        if res & T.RES_REC_FULL:
+            self.recorder.rotate()
+            T.set_recorder_chunk(self._h, self.recorder.words, self.recorder.inputs)
 
-        if started and self.phase in (PH_RUNNING, PH_SETTLING):
-            op_state = self.device.operator_state if self._sim_device else None
-            self.recorder.add(t_trial, x, v, f, self.station.st, op_state)
+    def _output_external(self, t_trial: float) -> None:
+        """The force and the display to a device that is not the simulated one."""
+        s = self.station.st[0]
+        o = self._out
+        display = Display(bool(s["video_contact"]), (float(s["video_x"]), float(s["video_y"]), float(s["video_z"])),
+                          bool(s["link_stale"]), int(s["top_status"]))
+        self.device.output(t_trial, (float(o[T.OUT_FX]), float(o[T.OUT_FY]), float(o[T.OUT_FZ])), display)
 
-        self._supervise(t_s, s, stale, status)
-        self._advance(t_s, t_trial)
-        if self.log is not None:
-            self._log_tick(t_s, k, t_trial, x, v, f, s, stale, status)
-        return self.phase not in PHASES_OVER
+    def _log_rows(self, rows, decim: bool) -> None:
+        """The received rows to the log: all at a decimated tick, model updates always (a TOP's COMMAND rows never)."""
+        log = self.log
+        for r, typ in zip(rows, rows[:, M.F_TYPE].tolist()):
+            if typ != M.MSG_COMMAND and (decim or typ == M.MSG_STIFFNESS or typ == M.MSG_PLANE):
+                log.write_row(r)
+
+    @property
+    def inbox_dropped(self) -> int:
+        """Received rows beyond the station's inbox capacity of a tick (counted, not applied)."""
+        return int(self._ctr[T.CTR_INBOX_DROPPED])
 
     @staticmethod
     def _view_images(frames, write_image) -> None:
@@ -434,8 +479,12 @@ class OpRuntime:
             self.reporter.event("device_fault", "DEVICE FAULT: non-finite position or velocity reading: no commands "
                                 "sent (the TOP holds), zero force", t_s=t_s)
 
-    def _supervise(self, t_s: float, s: tuple, stale: int, status: int) -> None:
-        ever = s[_IDX["ever_linked"]]
+    def _supervise(self, t_s: float) -> None:
+        """Events of the link's and the TOP's state; called when one of them changed (``RES_WATCH``)."""
+        s = self.station.st[0]
+        stale = int(s["link_stale"])
+        status = int(s["top_status"])
+        ever = s["ever_linked"]
         if stale != self._prev_stale and ever:
             if stale:
                 self._stale_reported = True
@@ -445,7 +494,7 @@ class OpRuntime:
                 self._stale_reported = False
                 self.reporter.event("link_fresh", "telemetry again: force ramping back", t_s=t_s)
         self._prev_stale = stale
-        if status != self._prev_status and s[_IDX["tele_seq"]] >= 0:
+        if status != self._prev_status and s["tele_seq"] >= 0:
             if self._prev_status >= 0 or status != TOPS.TOP_STOPPED:
                 if status == TOPS.TOP_STOPPED:
                     if self.phase in (PH_RUNNING, PH_SETTLING) and self.t0_s is not None:
@@ -458,12 +507,17 @@ class OpRuntime:
                 else:
                     self.reporter.event("top_running", "TOP running", t_s=t_s)
             self._prev_status = status
-        if (self.auto_rearm and self.phase in (PH_RUNNING, PH_SETTLING) and status == TOPS.TOP_STOPPED and not stale
-                and not self._arm_pending and t_s >= self._next_auto_arm_s and self.link.established):
+        # the auto re-arm policy waits while the TOP is stopped and the link fresh (checked per tick then)
+        self._auto_watch = self.auto_rearm and status == TOPS.TOP_STOPPED and not stale
+
+    def _auto_rearm(self, t_s: float) -> None:
+        if (self.phase in (PH_RUNNING, PH_SETTLING) and not self._arm_pending and t_s >= self._next_auto_arm_s
+                and self.link.established):
             self._next_auto_arm_s = t_s + self.arm_timeout_s
             self.request_arm(t_s, "--auto-rearm: simulated operator action")
 
-    def _advance(self, t_s: float, t_trial: float) -> None:
+    def _advance(self, t_s: float, t_trial: float, done: bool) -> None:
+        """Phase changes: handshake and arming deadlines, the operator done (``done``), the end of the trial."""
         ph = self.phase
         if ph == PH_CONNECTING:
             if self.link.established:
@@ -478,7 +532,7 @@ class OpRuntime:
             if t_s > self.connect_timeout_s + self.arm_timeout_s:
                 self._fail(1, f"the TOP did not confirm the re-arm within {self.connect_timeout_s + self.arm_timeout_s:g} s")
         elif ph == PH_RUNNING:
-            if self.device.done or (self.console is not None and self.console.end_requested):
+            if done or (self.console is not None and self.console.end_requested):
                 self.phase = PH_SETTLING
                 self.t_done_s = t_trial
             elif t_trial + self.dt_s >= self.sc.max_duration_s - 1e-9:
@@ -492,24 +546,6 @@ class OpRuntime:
                 self.phase = PH_DONE
                 self.reporter.event("trial_end", f"operator done at {self.t_done_s:.3f} s; trial over")
 
-    def _log_tick(self, t_s, k, t_trial, x, v, f, s, stale, status) -> None:
-        if k % self.log_every == 0:
-            g = s.__getitem__
-            fx, fy, fz = f
-            self._trace.write((
-                t_trial, t_s, self.phase, x[0], x[1], x[2], v[0], v[1], v[2], fx, fy, fz, math.sqrt(fx * fx + fy * fy + fz * fz),
-                g(_IDX["xs_x"]), g(_IDX["xs_y"]), g(_IDX["xs_z"]), g(_IDX["fe_n"]),
-                g(_IDX["sigma_m"]), g(_IDX["d_m"]) - g(_IDX["sigma_m"]), g(_IDX["k_n_per_m"]), g(_IDX["pen_m"]),
-                g(_IDX["jump_n"]),
-                g(_IDX["video_contact"]), g(_IDX["video_x"]), g(_IDX["video_y"]), g(_IDX["video_z"]),
-                g(_IDX["delay_est_s"]), g(_IDX["energy_j"]), g(_IDX["link_gain"]), stale, status,
-                g(_IDX["cell_measured"]), g(_IDX["arm_request"]),
-            ))
-        if t_s >= self._next_state_s:
-            self._next_state_s = t_s + 0.1
-            self.log.write_json(TOPIC_OP_STATE, self.snapshot())
-            self._log_watch.check(t_s)
-
     # ---- whole run
 
     def run(self, *, realtime: bool = True) -> LoopStats:
@@ -519,7 +555,7 @@ class OpRuntime:
         self._signals = StopSignals(drv.stop)  # a signal while compiling is a requested stop too
         with self._signals:
             try:
-                took = warm_up_stations(self.sc, op=True, top=False)
+                took = warm_up_stations(self.sc, op=True, top=False) + T.warm_up_op_tick(self.sc)
                 if took > 1.0:
                     self.reporter.line(f"compiled the control code in {took:.1f} s (first run after an install or upgrade)")
                 self._stats = drv.run(self.tick)

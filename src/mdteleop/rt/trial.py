@@ -22,12 +22,23 @@ contact force vector) are NaN. ``compute_metrics`` then gives the same keys as
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
 from mdteleop.config import Scenario
-from mdteleop.core import messages as M
+from mdteleop.rt.optick import (
+    TALLY_FIRST,
+    TALLY_LAST,
+    TALLY_MODEL,
+    TALLY_RECEIVED,
+    TALLY_TELEMETRY,
+    TALLY_VIDEO,
+    new_tally,
+    record_row,
+    tally_row,
+    track_model_row,
+)
 from mdteleop.sim import operator as O
 from mdteleop.sim import runner as R
 from mdteleop.sim.metrics import compute_metrics
@@ -71,39 +82,50 @@ class OpRecorder:
         self._done: list[tuple[np.ndarray, np.ndarray]] = []
         self._state: np.ndarray | None = None
         self._state_words = np.zeros(0, dtype=np.int64)
+        self.fill = np.zeros(1, dtype=np.int64)  # rows of the current chunk (shared with the compiled OP tick)
         self._new_chunk()
 
     def _new_chunk(self) -> None:
-        self._words = np.zeros((self._chunk, len(self.STATE_FIELDS)), dtype=np.int64)
-        self._inputs = np.zeros((self._chunk, self.N_IN))
-        self._n = 0
+        self.words = np.zeros((self._chunk, len(self.STATE_FIELDS)), dtype=np.int64)
+        self.inputs = np.zeros((self._chunk, self.N_IN))
+        self.fill[0] = 0
+
+    def rotate(self) -> None:
+        """Keep the current chunk and start a new one (when it is full; the compiled OP tick
+        writes into :attr:`words` and :attr:`inputs` at :attr:`fill` and says so)."""
+        self._done.append((self.words, self.inputs))
+        self._new_chunk()
+
+    @property
+    def state_index(self) -> np.ndarray:
+        """Word indices in the OP state record of :attr:`STATE_FIELDS`."""
+        return self._idx
 
     def __len__(self) -> int:
-        return sum(len(w) for w, _ in self._done) + self._n
+        return sum(len(w) for w, _ in self._done) + int(self.fill[0])
 
     def add(self, t_s: float, x_m, v_m, f_n, state: np.ndarray, operator: np.void | None = None) -> None:
         """Record one tick at trial time ``t_s`` [s]: device position ``x_m`` [m] and velocity
         ``v_m`` [m/s], rendered force ``f_n`` [N], the station's state ``state`` (its (1,)
         ``OP_STATE`` array) and the simulated operator's state record (None: a real device)."""
-        n = self._n
-        if n == self._chunk:
-            self._done.append((self._words, self._inputs))
-            self._new_chunk()
-            n = 0
         if state is not self._state:  # the station keeps its state array: its word view is made once
             self._state, self._state_words = state, state.view(np.int64)
-        self._state_words.take(self._idx, out=self._words[n], mode="clip")  # the method: np.take dispatches
         if operator is None:
             xh0 = xh1 = xh2 = ph = math.nan
         else:
             xh0, xh1, xh2, ph = operator["xh_x"], operator["xh_y"], operator["xh_z"], operator["phase"]
-        self._inputs[n] = (t_s, x_m[0], x_m[1], x_m[2], v_m[0], v_m[1], v_m[2], f_n[0], f_n[1], f_n[2], xh0, xh1, xh2, ph)
-        self._n = n + 1
+        record_row(self.words, self.inputs, int(self.fill[0]), self._state_words, self._idx, float(t_s),
+                   float(x_m[0]), float(x_m[1]), float(x_m[2]), float(v_m[0]), float(v_m[1]), float(v_m[2]),
+                   float(f_n[0]), float(f_n[1]), float(f_n[2]), float(xh0), float(xh1), float(xh2), float(ph))
+        self.fill[0] += 1
+        if self.fill[0] == self._chunk:
+            self.rotate()
 
     def array(self) -> np.ndarray:
         """All rows so far, (n, ``R.N_REC``); the columns the OP cannot know are NaN."""
-        words = np.concatenate([w for w, _ in self._done] + [self._words[: self._n]])
-        inp = np.concatenate([i for _, i in self._done] + [self._inputs[: self._n]])
+        n = int(self.fill[0])
+        words = np.concatenate([w for w, _ in self._done] + [self.words[:n]])
+        inp = np.concatenate([i for _, i in self._done] + [self.inputs[:n]])
         st = {}
         for j, name in enumerate(self.STATE_FIELDS):
             col = np.ascontiguousarray(words[:, j])
@@ -147,7 +169,8 @@ class OpRecorder:
 
 
 class StreamCounter:
-    """Rows of one backward stream as the OP saw them.
+    """Rows of one backward stream as the OP saw them: a view of one row of a
+    :class:`LinkTally`'s counters (``rt.optick`` ``TALLY_*`` columns).
 
     ``received`` rows verified and delivered; ``sent`` inferred from the sender's
     contiguous sequence numbers (last - first + 1 over the rows received: what the TOP
@@ -156,55 +179,52 @@ class StreamCounter:
     endpoint's ``rejected_replay``).
     """
 
-    __slots__ = ("received", "first", "last")
+    __slots__ = ("_c",)
 
-    def __init__(self) -> None:
-        self.received = 0
-        self.first = math.inf
-        self.last = -math.inf
+    def __init__(self, counters: np.ndarray) -> None:
+        self._c = counters
 
-    def add(self, seq: float) -> None:
-        self.received += 1
-        if seq < self.first:
-            self.first = seq
-        if seq > self.last:
-            self.last = seq
+    @property
+    def received(self) -> int:
+        return int(self._c[TALLY_RECEIVED])
+
+    @property
+    def first(self) -> float:
+        return float(self._c[TALLY_FIRST])
+
+    @property
+    def last(self) -> float:
+        return float(self._c[TALLY_LAST])
 
     def reset(self) -> None:
         """A new TOP session numbers its rows afresh."""
-        self.__init__()
+        self._c[:] = new_tally()[0]
 
     def as_dict(self) -> dict:
         sent = int(self.last - self.first + 1) if self.received else 0
         return {"sent": sent, "received": self.received, "lost": max(0, sent - self.received), "duplicated": 0, "overflow": 0}
 
 
-@dataclass
 class LinkTally:
     """What the OP knows about the packets of the four streams (``metrics["packets"]`` keys).
 
     Commands: ``sent`` are the command rows handed to the socket; whether they arrived
     is known only to the TOP (its log's ``rx_commands``), so ``received``/``lost`` are
-    None here.
+    None here. The backward streams' counters are the (3, 3) array :attr:`counters`, which
+    the compiled OP tick (``rt.optick.op_tick``) counts into with the same ``tally_row``.
     """
 
-    commands_sent: int = 0
-    telemetry: StreamCounter = field(default_factory=StreamCounter)
-    model: StreamCounter = field(default_factory=StreamCounter)
-    video: StreamCounter = field(default_factory=StreamCounter)
+    def __init__(self) -> None:
+        self.commands_sent = 0
+        self.counters = new_tally()
+        self.telemetry = StreamCounter(self.counters[TALLY_TELEMETRY])
+        self.model = StreamCounter(self.counters[TALLY_MODEL])
+        self.video = StreamCounter(self.counters[TALLY_VIDEO])
 
-    def add_rows(self, rows: np.ndarray, types: list[float] | None = None) -> None:
-        """Count received rows; ``types`` their ``F_TYPE`` column as a list, if the caller has it."""
-        # plain-Python columns: indexing numpy rows one by one costs microseconds per tick
-        if types is None:
-            types = rows[:, M.F_TYPE].tolist()
-        for t, seq in zip(types, rows[:, M.F_SEQ].tolist()):
-            if t == M.MSG_TELEMETRY:
-                self.telemetry.add(seq)
-            elif t == M.MSG_STIFFNESS or t == M.MSG_PLANE:
-                self.model.add(seq)
-            elif t == M.MSG_VIDEO:
-                self.video.add(seq)
+    def add_rows(self, rows: np.ndarray) -> None:
+        """Count received rows (COMMAND rows and unknown types are not counted)."""
+        for r in np.asarray(rows, dtype=np.float64):
+            tally_row(self.counters, r)
 
     def reset_backward(self) -> None:
         for c in (self.telemetry, self.model, self.video):
@@ -225,36 +245,20 @@ class ModelTracker:
     CELL_K_SENT the newest value (by sequence number), CELL_MEASURED 1 once a measured
     value arrived, CELL_EST_TIME the first measured update's send time minus its contact
     onset [s] (the TOP's measuring time when that update was the first send of the
-    release).
+    release). The compiled OP tick applies rows with the same ``track_model_row``.
     """
 
     def __init__(self, n_cells: int) -> None:
         self.cells = np.zeros((n_cells, TOPS.CELL_COLS))
-        self._seq = np.full(n_cells, -1.0)
+        self.seq = np.full(n_cells, -1.0)
 
     def reset_sequences(self) -> None:
-        self._seq[:] = -1.0
+        self.seq[:] = -1.0
 
-    def add_rows(self, rows: np.ndarray, types: list[float] | None = None) -> None:
-        """Apply the STIFFNESS rows among ``rows``; ``types`` their ``F_TYPE`` column as a list, if known."""
-        if M.MSG_STIFFNESS not in (rows[:, M.F_TYPE].tolist() if types is None else types):
-            return  # most ticks: telemetry only (no numpy row indexing)
-        n = self.cells.shape[0]
-        for r in rows:
-            if int(r[M.F_TYPE]) != M.MSG_STIFFNESS:
-                continue
-            c = int(r[M.K_CELL])
-            k = float(r[M.K_VALUE])
-            if not (0 <= c < n and math.isfinite(k) and k > 0.0) or r[M.F_SEQ] <= self._seq[c]:
-                continue
-            self._seq[c] = r[M.F_SEQ]
-            self.cells[c, TOPS.CELL_K_SENT] = k
-            self.cells[c, TOPS.CELL_REL_STD] = r[M.K_REL_STD]
-            if r[M.K_MEASURED] != 0.0:
-                if self.cells[c, TOPS.CELL_MEASURED] == 0.0:
-                    self.cells[c, TOPS.CELL_EST_TIME] = r[M.F_T_SEND] - r[M.K_T_CONTACT]
-                    self.cells[c, TOPS.CELL_T_CONTACT] = r[M.K_T_CONTACT]
-                self.cells[c, TOPS.CELL_MEASURED] = 1.0
+    def add_rows(self, rows: np.ndarray) -> None:
+        """Apply the STIFFNESS rows among ``rows``."""
+        for r in np.asarray(rows, dtype=np.float64):
+            track_model_row(self.cells, self.seq, r)
 
 
 @dataclass

@@ -198,6 +198,8 @@ class OpRuntime:
         self._out1 = self.station.outbox[:1]  # the usual one command, without a slice per tick
         # a device without a button of its own (the default method) is not asked at every tick
         self._has_button = type(self.device).arm_pressed is not HapticDevice.arm_pressed
+        self._t_last = sc.max_duration_s - 1e-9  # [s] a trial whose next tick reaches this is over
+        self._plain_advance = self._sim_device and console is None  # nothing but the two tests above ends a trial
         self._trace: RecordChannel | None = None
         self._log_watch = LogWatch(self.reporter, log)
         if log is not None:
@@ -406,8 +408,12 @@ class OpRuntime:
             self._supervise(t_s)
         if self._auto_watch:
             self._auto_rearm(t_s)
-        if ph != PH_DONE:
-            self._advance(t_s, t_trial, (res & T.RES_DONE) != 0 if self._sim_device else self.device.done)
+        # a running trial with the simulated operator changes phase only when the operator is done or at
+        # the trial's end (the same test as _advance's); anything else goes through _advance
+        if not (ph == PH_RUNNING and self._plain_advance and not res & T.RES_DONE
+                and t_trial + self.dt_s < self._t_last):
+            if ph != PH_DONE:
+                self._advance(t_s, t_trial, (res & T.RES_DONE) != 0 if self._sim_device else self.device.done)
         if log is not None:
             if len(rows) and (decim or res & T.RES_MODEL_ROWS):
                 self._log_rows(rows, decim)
@@ -535,7 +541,7 @@ class OpRuntime:
             if done or (self.console is not None and self.console.end_requested):
                 self.phase = PH_SETTLING
                 self.t_done_s = t_trial
-            elif t_trial + self.dt_s >= self.sc.max_duration_s - 1e-9:
+            elif t_trial + self.dt_s >= self._t_last:
                 self.phase = PH_DONE
                 self.reporter.event("trial_end", f"trial ended at its maximum duration {self.sc.max_duration_s:g} s")
                 if self.device.reports_done:

@@ -110,3 +110,16 @@ def test_a_non_finite_reading_of_a_real_device_renders_zero_force_and_sends_noth
     assert arrays.ctr[T.CTR_BAD_ROWS] == 1 and tuple(arrays.out[:3]) == (0.0, 0.0, 0.0)
     assert not res & T.RES_WATCH  # nothing of the link changed
     assert side.w_st.tobytes() == OperatorSide(sc, np.random.default_rng(7)).w_st.tobytes()  # a real device: not stepped
+
+
+def test_rows_beyond_the_inbox_are_counted_not_applied_and_still_tallied():
+    sc = Scenario()
+    station, side, tally, model, rec = _parts(sc, 16)
+    h, arrays = T.make_op_tick(station, side, tally, model, rec, float(sc.world.device_f_max_n))
+    cap = station.inbox.shape[0]
+    rows = np.stack([Telemetry(i + 1, 0.0, (0.0, 0.0, 0.1), (0.0, 0.0, 0.0), -1, 0.0, 0.0, 0).to_row()
+                     for i in range(cap + 44)])
+    T.op_tick(h, rows, 0.0, math.nan, T.IN_SIM)
+    assert arrays.ctr[T.CTR_INBOX_DROPPED] == 44
+    assert station.st[0]["rx_telemetry"] == cap and station.st[0]["tele_seq"] == cap  # the inbox's rows applied
+    assert tally.telemetry.received == cap + 44 and tally.telemetry.last == cap + 44  # what arrived, all of it

@@ -291,7 +291,7 @@ def warm_up_stations(sc, *, op: bool, top: bool, sensor_geometry=None) -> float:
 
     The first run after an install or an upgrade compiles for tens of seconds; doing it
     here keeps that out of the control loop (a tick must never take seconds). ``op``:
-    OP station and simulated operator side; ``top``: TOP station (with
+    OP station and simulated operator side, and the OP runtime's compiled tick; ``top``: TOP station (with
     ``sensor_geometry``, default the simulated robot's) and simulated world.
     """
     import numpy as np
@@ -314,6 +314,9 @@ def warm_up_stations(sc, *, op: bool, top: bool, sensor_geometry=None) -> float:
             x, v = side.reading()
             f, _ = st.step(k * sc.dt_s, x, v, rows[:1])
             side.step(k * sc.dt_s, f, False, x)
+        from mdteleop.rt.optick import warm_up_op_tick  # the OP runtime's tick: the same code in one call
+
+        warm_up_op_tick(sc)
     if top:
         world = RemoteWorld(sc, np.random.default_rng(0))
         geom = world.geom if sensor_geometry is None else sensor_geometry

@@ -57,7 +57,6 @@ from mdteleop.rt.common import (
     StopSignals,
     clean_json,
     log_status,
-    warm_up_stations,
 )
 from mdteleop.rt.devices import Display, HapticDevice, SimulatedDevice
 from mdteleop.rt.loop import LoopStats
@@ -561,7 +560,7 @@ class OpRuntime:
         self._signals = StopSignals(drv.stop)  # a signal while compiling is a requested stop too
         with self._signals:
             try:
-                took = warm_up_stations(self.sc, op=True, top=False) + T.warm_up_op_tick(self.sc)
+                took = T.warm_up_op_tick(self.sc)  # the station and the simulated operator run inside it
                 if took > 1.0:
                     self.reporter.line(f"compiled the control code in {took:.1f} s (first run after an install or upgrade)")
                 self._stats = drv.run(self.tick)

@@ -322,4 +322,7 @@ def warm_up_stations(sc, *, op: bool, top: bool, sensor_geometry=None) -> float:
             xs, vs, fm, ranges, frame = world.sense(k)
             f, _ = st.step(k * sc.dt_s, xs, vs, fm, rows[1:], ranges=ranges if sensor_geometry is None else None, frame=frame)
             world.actuate(f)
+        from mdteleop.rt.toptick import warm_up as warm_up_top_tick
+
+        warm_up_top_tick(sc, sensor_geometry)  # the TOP runtime's tick kernels
     return time.perf_counter() - t0

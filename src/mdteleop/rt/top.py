@@ -46,7 +46,6 @@ from __future__ import annotations
 
 import inspect
 import math
-import operator
 import time
 from dataclasses import dataclass
 from typing import Callable
@@ -60,15 +59,13 @@ from mdteleop.net.link import Link, LinkConfig
 from mdteleop.net.mcaplog import McapLogger, RecordChannel
 from mdteleop.net.protocol import key_fingerprint
 from mdteleop.net.udp import UdpEndpoint
+from mdteleop.rt import toptick as TT
 from mdteleop.rt.clock import ClockOffsetEstimator
 from mdteleop.rt.common import (
     LogWatch,
     LoopDriver,
     Reporter,
     StopSignals,
-    finite_limited,
-    finite_rows,
-    finite_vec,
     log_status,
     warm_up_stations,
 )
@@ -200,6 +197,14 @@ class TopRuntime:
         self._fault_active = False
         self._robot_stale: str | None = None
         self._robot_wants_state = type(self.robot).station_state is not RobotBackend.station_state
+        self._robot_may_stale = type(self.robot).stale is not RobotBackend.stale
+        # the simulated robot's world is stepped inside the tick kernel (the same compiled sensors
+        # and slave integration as its sense and actuate), unless a subclass changes what they do
+        self._sim_inline = isinstance(self.robot, SimulatedRobot) and all(
+            getattr(type(self.robot), m) is getattr(SimulatedRobot, m) for m in ("sense", "actuate", "new_trial"))
+        self._sim = None
+        self._sim_world = None
+        self._bind_station()
         self._robot_told = False  # the current staleness was reported (hold or robot_stale event)
         self._robot_note_s = -math.inf
         self._trace: RecordChannel | None = None
@@ -215,6 +220,17 @@ class TopRuntime:
             self._ranges = RecordChannel(log, TOPIC_TOP_RANGES, ("t_s", *(f"range_{i}_m" for i in range(n_rays))),
                                          title="mdteleop.TopRanges", description="distance-sensor readings [m] of a "
                                          "tick that had any (null: none from that sensor), at most at the log rate")
+
+    def _bind_station(self) -> None:
+        """The tick kernel's handles of the current station (and simulated world)."""
+        self._tt, self._io, self._trace_row = TT.top_tick_handle(self.station)
+        self._outbox = self.station.outbox
+        if self._sim_inline:
+            self._bind_world()
+
+    def _bind_world(self) -> None:
+        self._sim_world = self.robot.world
+        self._sim = TT.sim_world_handle(self._sim_world)
 
     def _new_station(self, sc: Scenario) -> TOPS.TopStation:
         """A station for scenario ``sc``: its parameters with the runtime's clock handling (no
@@ -281,7 +297,11 @@ class TopRuntime:
         self._stop = True
 
     def tick(self, t_s: float, k: int) -> bool:
-        """One control tick at station time ``t_s`` [s] (tick index ``k``); False when the run should end."""
+        """One control tick at station time ``t_s`` [s] (tick index ``k``); False when the run should end.
+
+        The per-tick arithmetic (inbox, sensors, station, force limit, slave integration of the
+        simulated world, outgoing finite check, trace record) is one compiled call
+        (:mod:`mdteleop.rt.toptick`); the Python here acts on what changed."""
         if self._stop:
             return False
         self.t_s = t_s
@@ -290,121 +310,152 @@ class TopRuntime:
         c.ticks += 1
         ib = self.link.service(self.clock())
         session_changed = False
-        for ev in ib.events:
-            session_changed |= self._on_link_event(ev, t_s)
+        if ib.events:
+            for ev in ib.events:
+                session_changed |= self._on_link_event(ev, t_s)
         if ib.rtt_s is not None:
             self.clock_est.add_rtt(t_s, ib.rtt_s)
-        if session_changed:  # an ARM of the old session must not open a window in the new one
-            self.counters.dropped_at_session_change += len(ib.arms)
-        else:
-            for a in ib.arms:
-                self._on_arm(a, t_s)
-        cmd = _NO_ROWS
+        if ib.arms:
+            if session_changed:  # an ARM of the old session must not open a window in the new one
+                c.dropped_at_session_change += len(ib.arms)
+            else:
+                for a in ib.arms:
+                    self._on_arm(a, t_s)
+        decim = k % self.log_every == 0
         rows = ib.rows
+        arm_ok = True
         if len(rows):
             if session_changed:  # rows of the old and the new session may be mixed in this tick
                 c.dropped_at_session_change += len(rows)
+                rows = _NO_ROWS
             else:
-                # plain Python on the (usually one) row: numpy masks on tiny arrays cost microseconds each
-                cmd = rows
-                if any(t != M.MSG_COMMAND for t in rows[:, M.F_TYPE].tolist()):
-                    cmd = rows[rows[:, M.F_TYPE] == M.MSG_COMMAND]
-                    c.unexpected_rows += len(rows) - len(cmd)
-                for t_send in cmd[:, M.F_T_SEND].tolist():
-                    self.clock_est.add_one_way(t_s, t_send)
-                arm = [i for i, a in enumerate(cmd[:, M.C_ARM].tolist()) if a != 0.0]
-                if self.log is not None:
-                    decim = k % self.log_every == 0
-                    for i in range(len(cmd)):
-                        if decim or i in arm:
-                            self.log.write_row(cmd[i], topic=TOPIC_TOP_COMMAND_IN)
-                # an arm flag counts only inside the window an ARM request opened, and only once the
-                # clock offset is known, so the command that re-arms passed the age check
-                if arm and not (self.station.p[0]["clock_synced"] != 0 and self._arm_pending is not None
-                                and t_s <= self._arm_until_s):
-                    if int(self.station.st[0]["status"]) == TOPS.TOP_STOPPED:
-                        c.arm_flags_ignored += len(arm)  # a flag that would have re-armed the robot
-                    cmd[arm, M.C_ARM] = 0.0
+                arm_ok = self._commands_in(rows, t_s, decim)
         if t_s >= self._next_clock_s:
             self._next_clock_s = t_s + 0.1
             self._update_clock()
             self._check_auth_failures(t_s)
 
-        sense = self.robot.sense(k)
-        st = self.station.st[0]
-        prev = int(st["status"])
-        stalls_before = int(st["n_stalls"])
-        contact_before = int(st["in_contact"])
-        stale = self.robot.stale()
+        stale = self.robot.stale() if self._robot_may_stale else None
+        take = True
         if stale is not None or self._robot_stale is not None:
-            cmd = self._robot_freshness(stale, cmd, t_s)
-        fault = stale is None and not (finite_vec(sense.x_m) and finite_vec(sense.v_m_per_s) and finite_vec(sense.f_meas_n))
-        if fault:
+            take = self._robot_freshness(stale, t_s)
+        if self._sim is not None:
+            robot = self.robot
+            if robot.world is not self._sim_world:  # a new trial of the simulated robot
+                self._bind_world()
+            n_out, flags = TT.top_tick_sim(self._tt, self._sim, rows, take, arm_ok, decim, t_s, k - robot._tick0, time.time())
+            ranges = self._sim_world.ranges
+        else:
+            n_out, flags, ranges = self._tick_robot(k, t_s, rows, take, arm_ok, stale, decim)
+        if flags & TT.FLAG_FAULT:
             self._sensor_fault(t_s)
-        f, out = self.station.step(t_s, sense.x_m, sense.v_m_per_s, sense.f_meas_n, cmd,
-                                   ranges=sense.ranges_m, frame=sense.frame)
-        if fault:  # a robot whose sensors fail is stopped and needs an explicit re-arm
-            st["status"] = TOPS.TOP_STOPPED
-            st["armed"] = 0
-            f = (0.0, 0.0, 0.0)
         elif self._fault_active:
             self._fault_active = False
             self.reporter.event("sensor_ok", "sensor readings finite again (robot stays in safe stop until re-armed)", t_s=t_s)
-        status = int(st["status"])
-        if self._robot_wants_state:
-            ref = ((float(st["ref_x"]), float(st["ref_y"]), float(st["ref_z"])) if status == TOPS.TOP_RUNNING and st["ref_valid"]
-                   else (float(st["hold_x"]), float(st["hold_y"]), float(st["hold_z"])) if status == TOPS.TOP_HOLD
-                   else sense.x_m)
-            self.robot.station_state(t_s, status, ref, c.sessions)
-        self.robot.actuate(finite_limited(f, self.f_max_n))
-        out, bad = finite_rows(out)
-        c.rows_non_finite += bad
-        if self.link.established and len(out):
-            c.datagrams_sent += self.link.send_rows(out)
-            c.rows_sent += len(out)
+        if flags & TT.FLAG_COUNTS:
+            io = self._io
+            c.unexpected_rows += int(io[TT.IO_UNEXPECTED])
+            c.arm_flags_ignored += int(io[TT.IO_ARM_IGNORED])  # flags that would have re-armed the robot
+            c.rows_non_finite += int(io[TT.IO_NON_FINITE])
+            self.station.dropped += int(io[TT.IO_INBOX_DROPPED])
+        if n_out and self.link.established:
+            # a view of the station's outbox: the link seals it now (rewritten only at the next tick)
+            c.datagrams_sent += self.link.send_rows(self._outbox[:n_out])
+            c.rows_sent += n_out
         if self.video is not None:
             self.video.tick(self.link)
-        if int(st["in_contact"]) != contact_before:
-            if contact_before == 0:
-                self.reporter.event("contact", f"slave in contact (measured normal force {float(st['fn_meas_n']):.3f} N "
-                                    f"above {float(self.station.p[0]['contact_force_n']):g} N)", t_s=t_s)
-            else:
-                self.reporter.event("contact_end", "slave out of contact", t_s=t_s)
-        stall = int(st["n_stalls"]) != stalls_before
-        if stall:
-            self.counters.stalls += 1
-        if status != prev:
-            self._on_status(prev, status, t_s, fault, stall)
-        elif stall:  # held and resumed within the tick: the newest queued command was fresh
-            gap = float(st["gap_s"])
-            self.reporter.event("stall", f"TOP loop did not run for {gap * 1e3:.1f} ms (watchdog "
-                                f"{self.station.p[0]['watchdog_s'] * 1e3:g} ms): reference restarted from the slave, "
-                                "resumed on a fresh command", t_s=t_s, gap_s=gap)
+        if flags & (TT.FLAG_CONTACT | TT.FLAG_STALL | TT.FLAG_STATUS):
+            self._on_change(flags, t_s)
         if self._arm_pending is not None:
-            if status == TOPS.TOP_RUNNING:
+            if int(self.station.st[0]["status"]) == TOPS.TOP_RUNNING:
                 self._arm_used, self._arm_pending = self._arm_pending, None
             elif t_s > self._arm_until_s:
                 self.reporter.event("arm_expired", f"re-arm request {self._arm_pending} expired without a valid armed command",
                                     request_id=self._arm_pending)
                 self._arm_used, self._arm_pending = self._arm_pending, None
         if self.log is not None:
-            self._log_tick(t_s, k, out, sense)
-        if self.once and self._session_over and status == TOPS.TOP_STOPPED:
+            self._log_tick(t_s, n_out, flags, decim, ranges)
+        if self.once and self._session_over and int(self.station.st[0]["status"]) == TOPS.TOP_STOPPED:
             self.reporter.event("exit", "operator session over and robot in safe stop: exiting (--once)")
             return False
         return True
 
-    def _robot_freshness(self, stale: str | None, cmd: np.ndarray, t_s: float) -> np.ndarray:
+    def _commands_in(self, rows: np.ndarray, t_s: float, decim: bool) -> bool:
+        """The received rows' one-way clock samples and log records (commands of a logged tick,
+        and every command carrying the arm flag); returns whether an arm flag may reach the
+        station (the tick kernel clears it otherwise). Plain Python on the (usually one) row."""
+        arm = False
+        log = self.log
+        add = self.clock_est.add_one_way
+        for r in rows.tolist():
+            if r[M.F_TYPE] != M.MSG_COMMAND:
+                continue  # counted and dropped by the tick kernel
+            add(t_s, r[M.F_T_SEND])
+            flag = r[M.C_ARM] != 0.0
+            arm |= flag
+            if log is not None and (decim or flag):
+                log.write_row(r, topic=TOPIC_TOP_COMMAND_IN)
+        if not arm:
+            return True  # nothing to clear
+        # an arm flag counts only inside the window an ARM request opened, and only once the
+        # clock offset is known, so the command that re-arms passed the age check
+        return bool(self.station.p[0]["clock_synced"] != 0 and self._arm_pending is not None and t_s <= self._arm_until_s)
+
+    def _tick_robot(self, k: int, t_s: float, rows: np.ndarray, take: bool, arm_ok: bool, stale: str | None,
+                    decim: bool) -> tuple[int, int, np.ndarray]:
+        """The tick of a robot back-end other than the simulated one: its readings into the
+        tick kernel, the limited force it computed to :meth:`RobotBackend.actuate`."""
+        sense = self.robot.sense(k)
+        x, v, f = sense.x_m, sense.v_m_per_s, sense.f_meas_n
+        st = self.station
+        rg = st._no_ranges if sense.ranges_m is None else np.asarray(sense.ranges_m, dtype=np.float64)
+        fr = st._no_frame if sense.frame is None else np.asarray(sense.frame, dtype=np.float64)
+        n_out, flags = TT.top_tick_ext(self._tt, rows, take, arm_ok, stale is None, decim, t_s,
+                                       float(x[0]), float(x[1]), float(x[2]), float(v[0]), float(v[1]), float(v[2]),
+                                       float(f[0]), float(f[1]), float(f[2]), rg, fr, sense.frame is not None)
+        if self._robot_wants_state:
+            s = st.st[0]
+            status = int(s["status"])
+            ref = ((float(s["ref_x"]), float(s["ref_y"]), float(s["ref_z"])) if status == TOPS.TOP_RUNNING and s["ref_valid"]
+                   else (float(s["hold_x"]), float(s["hold_y"]), float(s["hold_z"])) if status == TOPS.TOP_HOLD
+                   else sense.x_m)
+            self.robot.station_state(t_s, status, ref, self.counters.sessions)
+        io = self._io
+        self.robot.actuate((float(io[TT.IO_FX]), float(io[TT.IO_FY]), float(io[TT.IO_FZ])))
+        return n_out, flags, rg
+
+    def _on_change(self, flags: int, t_s: float) -> None:
+        """Events of a tick in which the station's contact, stall count or status changed."""
+        st = self.station.st[0]
+        if flags & TT.FLAG_CONTACT:
+            if int(st["in_contact"]):
+                self.reporter.event("contact", f"slave in contact (measured normal force {float(st['fn_meas_n']):.3f} N "
+                                    f"above {float(self.station.p[0]['contact_force_n']):g} N)", t_s=t_s)
+            else:
+                self.reporter.event("contact_end", "slave out of contact", t_s=t_s)
+        stall = bool(flags & TT.FLAG_STALL)
+        if stall:
+            self.counters.stalls += 1
+        if flags & TT.FLAG_STATUS:
+            self._on_status(int(self._io[TT.IO_PREV_STATUS]), int(st["status"]), t_s, bool(flags & TT.FLAG_FAULT), stall)
+        elif stall:  # held and resumed within the tick: the newest queued command was fresh
+            gap = float(st["gap_s"])
+            self.reporter.event("stall", f"TOP loop did not run for {gap * 1e3:.1f} ms (watchdog "
+                                f"{self.station.p[0]['watchdog_s'] * 1e3:g} ms): reference restarted from the slave, "
+                                "resumed on a fresh command", t_s=t_s, gap_s=gap)
+
+    def _robot_freshness(self, stale: str | None, t_s: float) -> bool:
         """A stale robot stream is handled like a lost operator link: no command reaches the
         station (it holds at once, safe stop ``stop_s`` later; commands again within that time
-        resume); the hold or stop event names the stream."""
+        resume); the hold or stop event names the stream. Returns whether this tick's commands
+        reach the station."""
         st = self.station.st[0]
         if stale is None:
             if self._robot_told:
                 self.reporter.event("robot_fresh", "robot streams fresh again" + (
                     "" if int(st["status"]) == TOPS.TOP_STOPPED else ": commands resume"), t_s=t_s)
             self._robot_stale = None
-            return cmd
+            return True
         self.counters.robot_stale_ticks += 1
         if self._robot_stale is None:
             self._robot_stale = stale
@@ -418,7 +469,7 @@ class TopRuntime:
                 self.reporter.event("robot_stale", f"ROBOT STALE: {stale}: no command reaches the robot", t_s=t_s)
             else:
                 self._robot_told = False
-        return _NO_ROWS
+        return False
 
     def _sensor_fault(self, t_s: float) -> None:
         self.counters.sensor_faults += 1
@@ -479,6 +530,7 @@ class TopRuntime:
             self.robot.new_trial(self._k, sc)
         else:  # a back-end written for new_trial(tick)
             self.robot.new_trial(self._k)
+        self._bind_station()
         self._arm_pending = None
         self._arm_used = None
         self.clock_est.reset()
@@ -591,29 +643,19 @@ class TopRuntime:
             c.resumes += 1
             self.reporter.event("resumed", "valid commands again within the hold time: running", t_s=t_s)
 
-    def _log_tick(self, t_s: float, k: int, out: np.ndarray, sense) -> None:
+    def _log_tick(self, t_s: float, n_out: int, flags: int, decim: bool, ranges: np.ndarray) -> None:
+        """The tick's log records: outgoing rows (all on a logged tick, model updates always), the
+        trace record the tick kernel gathered, the distance readings, and the 10 Hz state."""
         log = self.log
-        decim = k % self.log_every == 0
-        if len(out):
-            for i, typ in enumerate(out[:, M.F_TYPE].tolist()):
+        if n_out and (decim or flags & TT.FLAG_MODEL_OUT):
+            for r in self._outbox[:n_out].tolist():
+                typ = r[M.F_TYPE]
                 if decim or typ == M.MSG_STIFFNESS or typ == M.MSG_PLANE:
-                    log.write_row(out[i])
+                    log.write_row(r)
         if decim:
-            s = self.station.st[0].item()  # one call for the whole record; field access on it costs ~0.5 us each
-            p = self.station.p[0]
-            head = _TRACE_HEAD(s)
-            self._trace.write((
-                t_s, head[0], head[1], head[2], head[3], t_s - head[4],
-                sense.x_m[0], sense.x_m[1], sense.x_m[2], *_TRACE_MID(s),
-                p["clock_offset_s"], p["clock_synced"], *_TRACE_TAIL(s),
-            ))
-            if self._ranges is not None:
-                rg = sense.ranges_m
-                if len(rg):
-                    # plain Python on a handful of values: a numpy reduction on them costs ~8 us
-                    vals = rg.tolist() if hasattr(rg, "tolist") else list(rg)
-                    if any(map(math.isfinite, vals)):
-                        self._ranges.write((t_s, *vals))
+            self._trace.write(self._trace_row.tolist())
+            if flags & TT.FLAG_RANGES and self._ranges is not None:
+                self._ranges.write((t_s, *ranges.tolist()))
         if t_s >= self._next_state_s:
             self._next_state_s = t_s + 0.1
             log.write_json(TOPIC_TOP_STATE, self.snapshot())
@@ -666,15 +708,7 @@ class TopRuntime:
 
 
 _NO_ROWS = np.zeros((0, M.MSG_LEN))
-_TOP_IDX = {n: i for i, n in enumerate(TOPS.TOP_STATE.names)}
-# the /top/trace fields taken from the station's state record, in TOP_TRACE_FIELDS order
-_TRACE_IDX = tuple(_TOP_IDX[n] for n in ("status", "armed", "have_cmd", "cmd_seq", "t_cmd_recv_s", "xr_x", "xr_y", "xr_z",
-                                          "fx", "fy", "fz", "fn_meas_n", "pen_m", "in_contact", "k_est_n_per_m",
-                                          "plane_valid", "d_m"))
-_TRACE_IDX_TAIL = tuple(_TOP_IDX[n] for n in ("ref_x", "ref_y", "ref_z", "ref_valid", "gap_s"))
-_TRACE_HEAD = operator.itemgetter(*_TRACE_IDX[:5])  # gathers from the state tuple in one C call
-_TRACE_MID = operator.itemgetter(*_TRACE_IDX[5:])
-_TRACE_TAIL = operator.itemgetter(*_TRACE_IDX_TAIL)
+assert len(TOP_TRACE_FIELDS) == TT.TRACE_LEN  # the tick kernel fills the trace record in this order
 
 
 def key_line(psk: bytes) -> str:

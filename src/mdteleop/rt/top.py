@@ -202,7 +202,6 @@ class TopRuntime:
         # and slave integration as its sense and actuate), unless a subclass changes what they do
         self._sim_inline = isinstance(self.robot, SimulatedRobot) and all(
             getattr(type(self.robot), m) is getattr(SimulatedRobot, m) for m in ("sense", "actuate", "new_trial"))
-        self._sim = None
         self._sim_world = None
         self._bind_station()
         self._robot_told = False  # the current staleness was reported (hold or robot_stale event)
@@ -222,15 +221,10 @@ class TopRuntime:
                                          "tick that had any (null: none from that sensor), at most at the log rate")
 
     def _bind_station(self) -> None:
-        """The tick kernel's handles of the current station (and simulated world)."""
-        self._tt, self._io, self._trace_row = TT.top_tick_handle(self.station)
+        """The tick kernel's handle of the current station (and simulated world)."""
+        self._sim_world = self.robot.world if self._sim_inline else None
+        self._tt, self._io, self._trace_row = TT.top_tick_handle(self.station, self._sim_world)
         self._outbox = self.station.outbox
-        if self._sim_inline:
-            self._bind_world()
-
-    def _bind_world(self) -> None:
-        self._sim_world = self.robot.world
-        self._sim = TT.sim_world_handle(self._sim_world)
 
     def _new_station(self, sc: Scenario) -> TOPS.TopStation:
         """A station for scenario ``sc``: its parameters with the runtime's clock handling (no
@@ -339,11 +333,11 @@ class TopRuntime:
         take = True
         if stale is not None or self._robot_stale is not None:
             take = self._robot_freshness(stale, t_s)
-        if self._sim is not None:
+        if self._sim_world is not None:
             robot = self.robot
             if robot.world is not self._sim_world:  # a new trial of the simulated robot
-                self._bind_world()
-            n_out, flags = TT.top_tick_sim(self._tt, self._sim, rows, take, arm_ok, decim, t_s, k - robot._tick0, time.time())
+                self._bind_station()
+            n_out, flags = TT.top_tick_sim(self._tt, rows, take, arm_ok, decim, t_s, k - robot._tick0, time.time())
             ranges = self._sim_world.ranges
         else:
             n_out, flags, ranges = self._tick_robot(k, t_s, rows, take, arm_ok, stale, decim)

@@ -8,8 +8,8 @@ simulator's code: watchdog, plane fit, stiffness estimation, slave control, Eq. 
 on a non-finite sensor reading, limit the actuator force, drop outgoing rows that hold
 NaN/Inf and, on a logged tick, gather the ``/top/trace`` record. Crossing from Python into
 compiled code costs a few hundred nanoseconds per argument (numba unboxes each array or
-record at every call), so the arrays live in two handles (:class:`TopTick` for the
-station, :class:`SimWorld` for the simulated world) passed as one argument each, and the
+record at every call), so the arrays live in one handle (:class:`TopTick` for the
+station, :class:`TopSimTick` for the station and the simulated world) passed as one argument, and the
 results the runtime needs are a returned pair (rows to send, what changed) and a small
 ``io`` array it reads only when something changed.
 
@@ -78,34 +78,38 @@ structref.define_proxy(TopTick, TopTickType, ["state", "params", "cells", "rls",
 
 
 @structref.register
-class SimWorldType(types.StructRef):
+class TopSimTickType(types.StructRef):
     def preprocess_fields(self, fields):
         return tuple((n, types.unliteral(t)) for n, t in fields)
 
 
-class SimWorld(structref.StructRefProxy):
-    """The arrays and noise generator of one ``sim.sides.RemoteWorld`` (the same objects:
-    its state advances, its stream is drawn from) as one argument of compiled code."""
+class TopSimTick(structref.StructRefProxy):
+    """:class:`TopTick`'s fields and those of one ``sim.sides.RemoteWorld`` (its arrays and
+    noise generator, the same objects: its state advances, its stream is drawn from): the
+    station and the simulated world as one argument of compiled code."""
 
-    def __new__(cls, w_st, w_p, geom, rng, ranges, cam_q, frame, env_k):
-        return structref.StructRefProxy.__new__(cls, w_st, w_p, geom, rng, ranges, cam_q, frame, env_k)
+    def __new__(cls, st, p, cells, rls, fitbuf, geom, inbox, outbox, no_ranges, no_frame, io, trace,
+                w_st, w_p, w_geom, rng, ranges, cam_q, frame, env_k):
+        return structref.StructRefProxy.__new__(cls, st, p, cells, rls, fitbuf, geom, inbox, outbox, no_ranges,
+                                                no_frame, io, trace, w_st, w_p, w_geom, rng, ranges, cam_q, frame, env_k)
 
 
-structref.define_proxy(SimWorld, SimWorldType, ["w_st", "w_p", "geom", "rng", "ranges", "cam_q", "frame", "env_k"])
+structref.define_proxy(TopSimTick, TopSimTickType, ["state", "params", "cells", "rls", "fitbuf", "geom", "inbox",
+                                                    "outbox", "no_ranges", "no_frame", "io", "trace", "w_st", "w_p",
+                                                    "w_geom", "rng", "ranges", "cam_q", "frame", "env_k"])
 
 
-def top_tick_handle(station: TOPS.TopStation) -> tuple[TopTick, np.ndarray, np.ndarray]:
-    """(handle, io, trace) for ``station``: the handle shares the station's arrays."""
+def top_tick_handle(station: TOPS.TopStation, world=None) -> tuple[TopTick | TopSimTick, np.ndarray, np.ndarray]:
+    """(handle, io, trace) for ``station`` and, for :func:`top_tick_sim`, the simulated
+    ``world`` (a ``sim.sides.RemoteWorld``): the handle shares their arrays."""
     io = np.zeros(IO_LEN)
     trace = np.zeros(TRACE_LEN)
-    h = TopTick(station.st, station.p, station.cells, station.rls, station.fitbuf, station.sensor_geom,
-                station.inbox, station.outbox, station._no_ranges, station._no_frame, io, trace)
-    return h, io, trace
-
-
-def sim_world_handle(world) -> SimWorld:
-    """The handle of a ``sim.sides.RemoteWorld`` (its arrays and Generator, shared)."""
-    return SimWorld(world.w_st, world.w_p, world.geom, world.rng, world.ranges, world.cam_q, world.frame, world.env_k)
+    arrays = (station.st, station.p, station.cells, station.rls, station.fitbuf, station.sensor_geom,
+              station.inbox, station.outbox, station._no_ranges, station._no_frame, io, trace)
+    if world is None:
+        return TopTick(*arrays), io, trace
+    return TopSimTick(*arrays, world.w_st, world.w_p, world.geom, world.rng, world.ranges, world.cam_q, world.frame,
+                      world.env_k), io, trace
 
 
 @njit(cache=True, error_model="numpy", inline="always")
@@ -238,23 +242,23 @@ def _station_part(h, rows: np.ndarray, take: bool, arm_ok: bool, check_fault: bo
 
 
 @njit(cache=True, error_model="numpy")
-def top_tick_sim(h, w, rows: np.ndarray, take: bool, arm_ok: bool, decim: bool, t_s: float, tick: int,
+def top_tick_sim(h, rows: np.ndarray, take: bool, arm_ok: bool, decim: bool, t_s: float, tick: int,
                  wall_s: float) -> tuple[int, int]:
-    """One TOP tick with the simulated world ``w`` (:class:`SimWorld`) at station time ``t_s`` [s].
+    """One TOP tick of station and simulated world ``h`` (:class:`TopSimTick`) at station time ``t_s`` [s].
 
     ``tick`` the world's tick (counted from its trial's start), ``wall_s`` this host's wall
     clock [s] (a frame's capture time on it, for the console's display latency); ``rows`` the
     received rows, used when ``take``; ``arm_ok`` an ARM window is open; ``decim`` a logged
     tick. Sensors, station and slave integration, in the simulator's order."""
-    s = w.w_st[0]
-    q = w.w_p[0]
-    fmx, fmy, fmz, ready = W.sense_all(s, q, w.geom, w.rng, tick, w.ranges, w.cam_q, w.frame)
-    if ready:  # captured tick * dt - t_capture ago (the camera's latency)
-        w.frame[M.V_T_WALL] = wall_s - (tick * q.dt_s - w.frame[M.V_T_CAPTURE])
+    s = h.w_st[0]
+    q = h.w_p[0]
+    fmx, fmy, fmz, ready = W.sense_all(s, q, h.w_geom, h.rng, tick, h.ranges, h.cam_q, h.frame)
+    if ready:  # captured tick * dt - t_capture ago (the camera's latency; rt.robots.SimulatedRobot.sense)
+        h.frame[M.V_T_WALL] = wall_s - (tick * q.dt_s - h.frame[M.V_T_CAPTURE])
     n_out, flags = _station_part(h, rows, take, arm_ok, True, decim, s.xs_x, s.xs_y, s.xs_z, s.vs_x, s.vs_y, s.vs_z,
-                                 fmx, fmy, fmz, w.ranges, w.frame, ready, t_s)
+                                 fmx, fmy, fmz, h.ranges, h.frame, ready, t_s)
     io = h.io
-    W.slave_integrate(s, q, w.env_k, io[IO_FX], io[IO_FY], io[IO_FZ])
+    W.slave_integrate(s, q, h.env_k, io[IO_FX], io[IO_FY], io[IO_FZ])
     return n_out, flags
 
 
@@ -278,9 +282,10 @@ def warm_up(sc, sensor_geometry=None) -> None:
     world = RemoteWorld(sc, np.random.default_rng(0))
     station = TOPS.TopStation(R.build_params(sc)["top"].copy(), world.geom if sensor_geometry is None else sensor_geometry)
     h, _, _ = top_tick_handle(station)
+    hs, _, _ = top_tick_handle(station, world)
     rows = np.zeros((1, M.MSG_LEN))
     rows[0, M.F_TYPE] = M.MSG_COMMAND
     for k in range(2):
-        top_tick_sim(h, sim_world_handle(world), rows, True, True, k == 0, k * sc.dt_s, k, 0.0)
+        top_tick_sim(hs, rows, True, True, k == 0, k * sc.dt_s, k, 0.0)
         top_tick_ext(h, rows, True, True, True, k == 0, k * sc.dt_s, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
                      station._no_ranges, station._no_frame, False)

@@ -201,7 +201,7 @@ class TopRuntime:
         # the simulated robot's world is stepped inside the tick kernel (the same compiled sensors
         # and slave integration as its sense and actuate), unless a subclass changes what they do
         self._sim_inline = isinstance(self.robot, SimulatedRobot) and all(
-            getattr(type(self.robot), m) is getattr(SimulatedRobot, m) for m in ("sense", "actuate", "new_trial"))
+            getattr(type(self.robot), m) is getattr(SimulatedRobot, m) for m in ("sense", "actuate", "new_trial", "stale", "station_state"))
         self._sim_world = None
         self._bind_station()
         self._robot_told = False  # the current staleness was reported (hold or robot_stale event)
@@ -329,18 +329,14 @@ class TopRuntime:
             self._update_clock()
             self._check_auth_failures(t_s)
 
-        stale = self.robot.stale() if self._robot_may_stale else None
-        take = True
-        if stale is not None or self._robot_stale is not None:
-            take = self._robot_freshness(stale, t_s)
-        if self._sim_world is not None:
+        if self._sim_world is not None:  # its streams are never stale
             robot = self.robot
             if robot.world is not self._sim_world:  # a new trial of the simulated robot
                 self._bind_station()
-            n_out, flags = TT.top_tick_sim(self._tt, rows, take, arm_ok, decim, t_s, k - robot._tick0, time.time())
+            n_out, flags = TT.top_tick_sim(self._tt, rows, True, arm_ok, decim, t_s, k - robot._tick0, time.time())
             ranges = self._sim_world.ranges
         else:
-            n_out, flags, ranges = self._tick_robot(k, t_s, rows, take, arm_ok, stale, decim)
+            n_out, flags, ranges = self._tick_robot(k, t_s, rows, arm_ok, decim)
         if flags & TT.FLAG_FAULT:
             self._sensor_fault(t_s)
         elif self._fault_active:
@@ -367,7 +363,7 @@ class TopRuntime:
                 self.reporter.event("arm_expired", f"re-arm request {self._arm_pending} expired without a valid armed command",
                                     request_id=self._arm_pending)
                 self._arm_used, self._arm_pending = self._arm_pending, None
-        if self.log is not None:
+        if self.log is not None and (decim or flags & TT.FLAG_MODEL_OUT or t_s >= self._next_state_s):
             self._log_tick(t_s, n_out, flags, decim, ranges)
         if self.once and self._session_over and int(self.station.st[0]["status"]) == TOPS.TOP_STOPPED:
             self.reporter.event("exit", "operator session over and robot in safe stop: exiting (--once)")
@@ -395,11 +391,14 @@ class TopRuntime:
         # clock offset is known, so the command that re-arms passed the age check
         return bool(self.station.p[0]["clock_synced"] != 0 and self._arm_pending is not None and t_s <= self._arm_until_s)
 
-    def _tick_robot(self, k: int, t_s: float, rows: np.ndarray, take: bool, arm_ok: bool, stale: str | None,
-                    decim: bool) -> tuple[int, int, np.ndarray]:
-        """The tick of a robot back-end other than the simulated one: its readings into the
-        tick kernel, the limited force it computed to :meth:`RobotBackend.actuate`."""
+    def _tick_robot(self, k: int, t_s: float, rows: np.ndarray, arm_ok: bool, decim: bool) -> tuple[int, int, np.ndarray]:
+        """The tick of a robot back-end other than the simulated one: its readings (unless
+        stale) into the tick kernel, the limited force it computed to :meth:`RobotBackend.actuate`."""
         sense = self.robot.sense(k)
+        stale = self.robot.stale() if self._robot_may_stale else None
+        take = True
+        if stale is not None or self._robot_stale is not None:
+            take = self._robot_freshness(stale, t_s)
         x, v, f = sense.x_m, sense.v_m_per_s, sense.f_meas_n
         st = self.station
         rg = st._no_ranges if sense.ranges_m is None else np.asarray(sense.ranges_m, dtype=np.float64)
@@ -659,7 +658,7 @@ class TopRuntime:
 
     def run(self, duration_s: float | None = None, *, realtime: bool = True) -> LoopStats:
         """Serve until ``duration_s`` [s] (None: until a signal or, with ``once``, the end of the session)."""
-        geom = None if isinstance(self.robot, SimulatedRobot) else self.robot.sensor_geometry
+        geom = None if self._sim_world is not None else self.robot.sensor_geometry  # which tick kernel to warm up
         drv = LoopDriver("top", self.sc.rate_hz, self.reporter, self.log, realtime=realtime)
         self._signals = StopSignals(drv.stop)  # a signal while compiling is a requested stop too
         with self._signals:

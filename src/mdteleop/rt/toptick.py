@@ -274,18 +274,22 @@ def top_tick_ext(h, rows: np.ndarray, take: bool, arm_ok: bool, check_fault: boo
 
 
 def warm_up(sc, sensor_geometry=None) -> None:
-    """Compile (or load from numba's disk cache) both tick kernels on scratch copies of a
-    station and a simulated world for scenario ``sc`` (``rt.common.warm_up_stations``)."""
+    """Compile (or load from numba's disk cache) the tick kernel a TOP runtime uses, on scratch
+    copies of a station (and simulated world) for scenario ``sc`` (``rt.common.warm_up_stations``):
+    :func:`top_tick_sim` for the simulated robot (``sensor_geometry`` None), else
+    :func:`top_tick_ext` for a robot with these distance-sensor rays. Building a handle type's
+    constructor the first time in a process takes ~0.2-0.4 s (numba does not cache it)."""
     from mdteleop.sim import runner as R
     from mdteleop.sim.sides import RemoteWorld
 
     world = RemoteWorld(sc, np.random.default_rng(0))
     station = TOPS.TopStation(R.build_params(sc)["top"].copy(), world.geom if sensor_geometry is None else sensor_geometry)
-    h, _, _ = top_tick_handle(station)
-    hs, _, _ = top_tick_handle(station, world)
     rows = np.zeros((1, M.MSG_LEN))
     rows[0, M.F_TYPE] = M.MSG_COMMAND
+    h, _, _ = top_tick_handle(station, world if sensor_geometry is None else None)
     for k in range(2):
-        top_tick_sim(hs, rows, True, True, k == 0, k * sc.dt_s, k, 0.0)
-        top_tick_ext(h, rows, True, True, True, k == 0, k * sc.dt_s, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
-                     station._no_ranges, station._no_frame, False)
+        if sensor_geometry is None:
+            top_tick_sim(h, rows, True, True, k == 0, k * sc.dt_s, k, 0.0)
+        else:
+            top_tick_ext(h, rows, True, True, True, k == 0, k * sc.dt_s, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
+                         station._no_ranges, station._no_frame, False)

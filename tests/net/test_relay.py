@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from mdteleop.core.messages import Command
+from mdteleop.net import relay as relay_mod
 from mdteleop.net.relay import GilbertElliottLoss, Impairment, Relay, relay_main
 from mdteleop.net.udp import UdpEndpoint
 
@@ -286,25 +287,60 @@ def _wakeups(net, slack_s: float, n: int = 150, spacing_s: float = 0.001, delay_
         time.sleep(spacing_s)  # sleeping, not spinning: the relay thread needs the GIL
         got += len(server.recv_all())
     assert wait_until(lambda: (got + len(server.recv_all())) >= n or relay.stats.forward.sent >= n, 2.0)
+    assert relay.stats.forward.sent == n
     return relay.wakeups
 
 
-def test_releases_ride_on_arrivals_within_the_slack_and_never_early(net):
-    client, server, make = net
-    w0 = _wakeups(net, 0.0)
-    w1 = _wakeups(net, 1e-3)
-    # without slack every arrival and every release is a wake-up of its own (~2 per datagram);
-    # with a slack of one spacing most releases share the wake-up of a later arrival
-    assert w1 < 0.8 * w0, (w0, w1)
-    # never early, late by the slack at most (plus the scheduling of a loaded machine)
-    relay = make(Impairment(delay_s=0.020), release_slack_s=1e-3)
-    for i in range(10):
-        t0 = time.perf_counter_ns()
-        client.send(PKT.pack(i, t0), relay.listen_address)
+def _delays(net, relay, n: int = 10) -> list[float]:
+    """Send n datagrams one at a time through ``relay``; their delays [s] on arrival at the server."""
+    client, server, _ = net
+    out = []
+    for i in range(n):
+        client.send(PKT.pack(i, time.perf_counter_ns()), relay.listen_address)
         got = None
         end = time.monotonic() + 1.0
         while got is None and time.monotonic() < end:
             select.select([server.sock], [], [], 0.05)
             for d, _ in server.recv_all():
                 got = (time.perf_counter_ns() - PKT.unpack_from(d)[1]) * 1e-9
-        assert got is not None and 0.020 <= got < 0.020 + 1e-3 + 0.010, got
+        assert got is not None, f"datagram {i} did not arrive"
+        out.append(got)
+    return out
+
+
+@pytest.mark.skipif(relay_mod.SO_TIMESTAMPNS is None, reason="no kernel receive timestamps here")
+def test_arrivals_wake_nothing_and_releases_share_wakeups_within_the_slack(net):
+    n = 150
+    # kernel-stamped arrivals wait in the socket for the next release's wake-up: about one per
+    # datagram (its release) instead of two (its arrival and its release)
+    w0 = _wakeups(net, 0.0, n)
+    assert w0 < 1.4 * n, w0
+    # a slack of more than two spacings puts two or more releases in one wake-up
+    w1 = _wakeups(net, 1e-3, n, spacing_s=0.0003)
+    assert w1 < 0.7 * n, w1
+    # never early, late by the slack at most (plus the scheduling of a loaded machine)
+    _, _, make = net
+    for d in _delays(net, make(Impairment(delay_s=0.020), release_slack_s=1e-3)):
+        assert 0.020 <= d < 0.020 + 1e-3 + 0.010, d
+
+
+def test_without_kernel_timestamps_arrivals_are_stamped_when_read(net, monkeypatch):
+    monkeypatch.setattr(relay_mod, "SO_TIMESTAMPNS", None)
+    n = 100
+    w = _wakeups(net, 0.0, n)
+    assert w >= 1.5 * n, w  # every arrival woke it up, and every release
+    _, _, make = net
+    for d in _delays(net, make(Impairment(delay_s=0.020))):
+        assert 0.020 <= d < 0.020 + 0.010, d
+
+
+@pytest.mark.skipif(relay_mod.SO_TIMESTAMPNS is None, reason="no kernel receive timestamps here")
+@pytest.mark.parametrize("step_s", [10.0, -10.0])
+def test_a_wall_clock_step_does_not_release_early(net, monkeypatch, step_s):
+    # the kernel stamped the datagrams on the wall clock before the step, the relay maps them after
+    monkeypatch.setattr(relay_mod, "_realtime_ns", lambda: time.time_ns() + int(step_s * 1e9))
+    _, _, make = net
+    relay = make(Impairment(delay_s=0.020), Impairment(delay_s=0.020))
+    for d in _delays(net, relay):
+        assert 0.020 <= d < 0.020 + 0.010, d
+    assert relay.stats.forward.mean_delay_s == pytest.approx(0.020, abs=1e-6)

@@ -10,10 +10,14 @@ released before one that arrived earlier on the same channel (its release time i
 to the previous one's); with it, jitter may reorder. The relay does not need the key: it
 forwards opaque ciphertext.
 
-Single thread: ``selectors`` over two non-blocking sockets and a heap of release times
-(``time.perf_counter_ns``). Queues are bounded (``max_queue`` datagrams per channel;
-overflow is dropped and counted). Seeds: the same seed gives the same loss, duplication
-and delay decisions for the same sequence of arriving datagrams, independent of timing.
+Single thread: ``select`` over two non-blocking sockets and, per channel, a queue of release
+times (``time.perf_counter_ns``): a FIFO in order, a heap with ``reorder``. Arrivals are stamped
+by the kernel (``SO_TIMESTAMPNS``), so the relay need not wake up for each of them: it sleeps
+until the next release is due (within ``release_slack_s``) and drains what arrived meanwhile in
+one batch, watching a socket for arrivals only while one could be due before that (see
+:class:`Relay`). Queues are bounded (``max_queue`` datagrams per channel; overflow is dropped
+and counted). Seeds: the same seed gives the same loss, duplication and delay decisions for the
+same sequence of arriving datagrams, independent of timing.
 """
 
 from __future__ import annotations
@@ -21,11 +25,13 @@ from __future__ import annotations
 import heapq
 import math
 import random
-import selectors
+import select
 import socket
+import struct
 import sys
 import threading
 import time
+from collections import deque
 from dataclasses import asdict, dataclass, field
 from typing import Callable, TextIO
 
@@ -40,6 +46,15 @@ MAX_RELEASE_SLACK_S = 1e-3  # [s] its bound: small against any delay worth emula
 # to end; one step lower, a station's wake-up preempts the relay, which still preempts everything
 # not real-time (the log writers, other jobs) and so keeps its release times under load.
 RELAY_PRIORITY = 40
+# Kernel receive timestamps: SO_TIMESTAMPNS (Linux; Python's socket module does not name it, 35 in
+# asm-generic), an SCM_TIMESTAMPNS control message holding a struct timespec on CLOCK_REALTIME.
+SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35 if sys.platform.startswith("linux") else None)
+_TIMESPEC = struct.Struct("@ll")
+_ANC_SPACE = socket.CMSG_SPACE(_TIMESPEC.size) if hasattr(socket, "CMSG_SPACE") else 0
+# [ns] longest a socket goes undrained while the relay waits for a release instead of arrivals: the
+# datagrams it queues meanwhile (8 at 4 kHz) stay far below a default receive buffer (~200 datagrams)
+MAX_UNDRAINED_NS = 2_000_000
+_realtime_ns = time.time_ns  # CLOCK_REALTIME, the kernel timestamps' clock (a name, so a test can step it)
 
 
 @dataclass(frozen=True)
@@ -156,11 +171,12 @@ class RelayStats:
     backward: ChannelStats = field(default_factory=ChannelStats)
     foreign: int = 0  # datagrams on the listen socket from someone other than the client
     recv_errors: int = 0
+    wakeups: int = 0  # returns from the relay's wait (an arrival or a release due): its main cost
     client: Address | None = None
 
     def as_dict(self) -> dict:
         d = {"forward": asdict(self.forward), "backward": asdict(self.backward)}
-        d.update(foreign=self.foreign, recv_errors=self.recv_errors)
+        d.update(foreign=self.foreign, recv_errors=self.recv_errors, wakeups=self.wakeups)
         return d
 
     def summary(self) -> str:
@@ -173,7 +189,7 @@ class RelayStats:
                 f"sent {c.sent} send_errors {c.send_errors} max_in_flight {c.max_queue} "
                 f"mean_delay {'-' if md != md else f'{md * 1e3:.2f} ms'}"
             )
-        lines.append(f"foreign {self.foreign} recv_errors {self.recv_errors}")
+        lines.append(f"foreign {self.foreign} recv_errors {self.recv_errors} wakeups {self.wakeups}")
         return "\n".join(lines)
 
 
@@ -188,6 +204,51 @@ class _Channel:
         self.last_release_ns = 0
         self.in_flight = 0
         self.max_queue = max_queue
+        # datagrams in flight as (release ns, arrival ns, data): in order their release times never
+        # decrease, so a FIFO holds them; with reordering a heap (an order number breaks ties)
+        self.queue: deque | list = [] if imp.reorder else deque()
+        self._order = 0
+        # the earliest a datagram arriving now can be due, after now [ns] (the jitter may take it to 0)
+        self.min_delay_ns = 0 if imp.jitter_s > 0.0 else int(round(imp.delay_s * 1e9))
+
+    def push(self, release_ns: int, arrived_ns: int, data: bytes | bytearray) -> None:
+        if self.imp.reorder:
+            self._order += 1
+            heapq.heappush(self.queue, (release_ns, self._order, arrived_ns, data))  # type: ignore[arg-type]
+        else:
+            self.queue.append((release_ns, arrived_ns, data))  # type: ignore[union-attr]
+
+    def pop(self) -> tuple:
+        if self.imp.reorder:
+            t, _, arrived, data = heapq.heappop(self.queue)  # type: ignore[arg-type]
+            return t, arrived, data
+        return self.queue.popleft()  # type: ignore[union-attr]
+
+    def next_release_ns(self) -> int | None:
+        return self.queue[0][0] if self.queue else None
+
+    def last_due_by_ns(self, limit_ns: int) -> int:
+        """The latest release time [ns] in the queue that is at most ``limit_ns`` (0: none).
+
+        In order the queue is sorted and only its first few are looked at; a heap is not, and
+        only its first (the earliest) counts.
+        """
+        q = self.queue
+        if not q or q[0][0] > limit_ns:
+            return 0
+        if self.imp.reorder:
+            return q[0][0]
+        last = 0
+        for item in q:  # type: ignore[union-attr]
+            if item[0] > limit_ns:
+                break
+            last = item[0]
+        return last
+
+    def earliest_due_ns(self, now_ns: int) -> int:
+        """The earliest release time [ns] a datagram arriving after ``now_ns`` can get."""
+        t = now_ns + self.min_delay_ns
+        return t if self.imp.reorder or t > self.last_release_ns else self.last_release_ns
 
     def delay_ns(self) -> int:
         d = self.imp.delay_s
@@ -237,6 +298,20 @@ class Relay:
     kernel's timer slack and the wake-up latency already make a release tens of µs late; 0
     wakes up for every release. Datagrams are still never released early, and the mean
     delay in :class:`ChannelStats` is the configured (scheduled) one.
+
+    Arrivals do not need a wake-up of their own: the kernel stamps each datagram when it
+    arrives (``SO_TIMESTAMPNS``) and the release time is that stamp + the delay, however late
+    the relay reads it. So the relay sleeps until the next release is due (+ the slack) and
+    reads a socket's arrivals in one batch then; it wakes up for an arrival only while one on
+    that socket could be due before (no datagram in flight, a jitter or a delay shorter than
+    the wait) and reads every socket at least every :data:`MAX_UNDRAINED_NS`. With OP and TOP
+    at 4 kHz and a constant delay that leaves about one wake-up per slack instead of one per
+    arrival. The stamp is on ``CLOCK_REALTIME``; it is mapped to ``perf_counter_ns`` at each
+    read, and a mapped stamp before the socket was last found empty (or began to be watched)
+    or after the read is a step of the wall clock and is replaced by the read time: a step
+    moves a release early by at most the time between two reads of the socket (2 ms while it
+    is not watched, 50 ms idle). Where the kernel gives no timestamps (not Linux) arrivals are
+    stamped when read and every one wakes the relay.
     """
 
     def __init__(
@@ -256,7 +331,6 @@ class Relay:
         if not (math.isfinite(release_slack_s) and 0.0 <= release_slack_s <= MAX_RELEASE_SLACK_S):
             raise ValueError(f"release_slack_s={release_slack_s} not in 0..{MAX_RELEASE_SLACK_S:g} s")
         self._slack_ns = int(round(release_slack_s * 1e9))
-        self.wakeups = 0  # returns from the loop's wait (an arrival or a release due): the relay's cost driver
         self.forward_imp = forward or Impairment()
         self.backward_imp = backward or Impairment()
         self.seed = int(seed)
@@ -292,12 +366,25 @@ class Relay:
         self._fwd = _Channel(self.forward_imp, self.seed, "forward", max_queue)
         self._bwd = _Channel(self.backward_imp, self.seed, "backward", max_queue)
         self.stats = RelayStats(self._fwd.stats, self._bwd.stats)
-        self._heap: list[tuple[int, int, int, bytes, int]] = []  # (release ns, order, direction, data, arrival ns)
-        self._order = 0
+        self._kernel_ts = SO_TIMESTAMPNS is not None and _ANC_SPACE > 0
+        if self._kernel_ts:
+            try:
+                for s in (self._client_sock, self._server_sock):
+                    s.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
+            except OSError:
+                self._kernel_ts = False
+        # per socket [perf_counter_ns]: when it was last found empty, or began to be watched for the
+        # current wait: no datagram read later arrived before (the lower bound of a mapped stamp)
+        self._floor_ns = [0, 0]
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._buf = bytearray(MAX_UDP)
         self._closed = False
+
+    @property
+    def wakeups(self) -> int:
+        """Returns from the relay's wait so far (:attr:`RelayStats.wakeups`)."""
+        return self.stats.wakeups
 
     @property
     def listen_address(self) -> Address:
@@ -307,52 +394,69 @@ class Relay:
     # ---- event handling
 
     def _drain(self, sock: socket.socket, direction: int, now_ns: int) -> None:
+        """Read what ``sock`` queued (at most 4,096 datagrams) and schedule it; ``now_ns`` [ns] the wake-up."""
         buf = self._buf
         ch = self._fwd if direction == 0 else self._bwd
+        kernel = self._kernel_ts
+        if kernel:
+            # wall clock -> perf_counter_ns, sampled once per read (two clock reads, ~0.1 µs apart)
+            offset = _realtime_ns() - time.perf_counter_ns()
+            floor = self._floor_ns[direction]
         for _ in range(4096):
             try:
-                n, addr = sock.recvfrom_into(buf)
+                if kernel:
+                    n, anc, _, addr = sock.recvmsg_into((buf,), _ANC_SPACE)
+                else:
+                    n, addr = sock.recvfrom_into(buf)
             except (BlockingIOError, InterruptedError):
+                self._floor_ns[direction] = now_ns
                 return
             except OSError:
                 self.stats.recv_errors += 1
                 continue
+            arrived = now_ns
+            if kernel and anc:
+                sec, nsec = _TIMESPEC.unpack_from(anc[0][2])
+                arrived = sec * 1_000_000_000 + nsec - offset
+                if arrived < floor:  # before the socket was last found empty: the wall clock stepped
+                    arrived = now_ns  # read time: never early, late by its wait in the socket
+                elif arrived > now_ns:  # it came during this read, or the wall clock stepped back
+                    arrived = min(arrived, time.perf_counter_ns())
             if direction == 0:
                 a = (addr[0], addr[1])
-                if self.client is None or (a != self.client and now_ns - self._client_last_ns > self._client_idle_ns):
+                if self.client is None or (a != self.client and arrived - self._client_last_ns > self._client_idle_ns):
                     self.client = a
                     self.stats.client = a
                 if a != self.client:
                     self.stats.foreign += 1
                     continue
-                self._client_last_ns = now_ns
+                self._client_last_ns = arrived
             elif self.client is None:
                 self.stats.foreign += 1  # nobody to deliver to yet
                 continue
-            times = ch.schedule(now_ns)
+            times = ch.schedule(arrived)
             if times:
                 data = bytes(buf[:n])
                 for t in times:
-                    self._order += 1
-                    heapq.heappush(self._heap, (t, self._order, direction, data, now_ns))
+                    ch.push(t, arrived, data)
 
     def _release(self, now_ns: int) -> None:
-        heap = self._heap
-        while heap and heap[0][0] <= now_ns:
-            t, _, direction, data, arrived = heapq.heappop(heap)
-            ch = self._fwd if direction == 0 else self._bwd
-            ch.in_flight -= 1
-            try:
-                if direction == 0:
-                    self._server_sock.send(data)
-                else:
-                    self._client_sock.sendto(data, self.client)
-            except OSError:
-                ch.stats.send_errors += 1
-                continue
-            ch.stats.sent += 1
-            ch.stats.bytes_sent += len(data)
-            ch.stats.delay_sum_s += (t - arrived) * 1e-9
+        for direction, ch in ((0, self._fwd), (1, self._bwd)):
+            q = ch.queue
+            while q and q[0][0] <= now_ns:
+                t, arrived, data = ch.pop()
+                ch.in_flight -= 1
+                try:
+                    if direction == 0:
+                        self._server_sock.send(data)
+                    else:
+                        self._client_sock.sendto(data, self.client)
+                except OSError:
+                    ch.stats.send_errors += 1
+                    continue
+                ch.stats.sent += 1
+                ch.stats.bytes_sent += len(data)
+                ch.stats.delay_sum_s += (t - arrived) * 1e-9
 
     def run(self, duration_s: float | None = None) -> RelayStats:
         """Relay until ``duration_s`` [s] elapsed (None: until :meth:`stop`); returns the counters.
@@ -360,28 +464,47 @@ class Relay:
         Datagrams still queued at the end are discarded (not counted as sent).
         """
         end_ns = None if duration_s is None else time.perf_counter_ns() + int(duration_s * 1e9)
+        clock = time.perf_counter_ns
+        slack = self._slack_ns
+        socks = ((self._client_sock, 0, self._fwd), (self._server_sock, 1, self._bwd))
+        stats = self.stats
         # select() takes a timeout in microseconds; epoll/poll round up to milliseconds
-        sel = selectors.SelectSelector()
-        sel.register(self._client_sock, selectors.EVENT_READ, 0)
-        sel.register(self._server_sock, selectors.EVENT_READ, 1)
-        try:
-            while not self._stop.is_set():
-                now = time.perf_counter_ns()
-                if end_ns is not None and now >= end_ns:
-                    break
-                self._release(now)
-                wait_ns = 50_000_000  # re-check the stop flag at least every 50 ms
-                if self._heap:  # the next release, late by at most the slack unless an arrival comes first
-                    wait_ns = min(wait_ns, self._heap[0][0] + self._slack_ns - now)
-                if end_ns is not None:
-                    wait_ns = min(wait_ns, end_ns - now)
-                events = sel.select(max(0, wait_ns) * 1e-9)
-                self.wakeups += 1
-                now = time.perf_counter_ns()
-                for key, _ in events:
-                    self._drain(key.fileobj, key.data, now)  # type: ignore[arg-type]
-        finally:
-            sel.close()
+        while not self._stop.is_set():
+            now = clock()
+            if end_ns is not None and now >= end_ns:
+                break
+            self._release(now)
+            wait_ns = 50_000_000  # re-check the stop flag at least every 50 ms
+            nf, nb = self._fwd.next_release_ns(), self._bwd.next_release_ns()
+            if nf is not None or nb is not None:
+                # wake up when the last release due within the slack after the next one is due: all of
+                # them go in one wake-up, none early, the first late by at most the slack
+                limit = (nf if nb is None else (nb if nf is None or nb < nf else nf)) + slack
+                wake = max(self._fwd.last_due_by_ns(limit), self._bwd.last_due_by_ns(limit))
+                wait_ns = min(wait_ns, wake - now)
+            if end_ns is not None:
+                wait_ns = min(wait_ns, end_ns - now)
+            if not self._kernel_ts or (nf is None and nb is None):
+                watch = [s for s, _, _ in socks]  # nothing in flight: an arrival is the next event
+            else:
+                # an arrival needs a wake-up of its own only if it could be due before this one
+                wake_at = now + wait_ns
+                watch = [s for s, _, ch in socks if ch.earliest_due_ns(now) + slack < wake_at]
+                if len(watch) < 2:
+                    wait_ns = min(wait_ns, MAX_UNDRAINED_NS)
+            for s, direction, _ in socks:
+                if s in watch:  # what it reads after this wait came after this instant (or is late)
+                    self._floor_ns[direction] = now
+            if watch:
+                ready = select.select(watch, [], [], max(0, wait_ns) * 1e-9)[0]
+            else:
+                time.sleep(max(0, wait_ns) * 1e-9)
+                ready = []
+            stats.wakeups += 1
+            now = clock()
+            for s, direction, _ in socks:
+                if s in ready or s not in watch:  # an unwatched socket is read at every wake-up
+                    self._drain(s, direction, now)
         return self.stats
 
     def start(self) -> threading.Thread:

@@ -638,6 +638,11 @@ def relay_cmd(
             prev_sched = try_realtime(RELAY_PRIORITY)  # below the stations: see RELAY_PRIORITY
         for w in caught:
             typer.echo(f"relay: warning: {w.message}", err=True)
+    from mdteleop.rt.loop import TIMER_SLACK_NS, set_timer_slack
+
+    # the relay sleeps until its releases are due: the kernel's default timer slack (50 µs) would
+    # make every one that much later
+    prev_slack = set_timer_slack(TIMER_SLACK_NS)
     old = signal.signal(signal.SIGTERM, _term)
     try:
         relay_main(f"{lst[0]}:{lst[1]}" if ":" not in lst[0] else f"[{lst[0]}]:{lst[1]}",
@@ -649,6 +654,8 @@ def relay_cmd(
         _fail(str(e.strerror or e))
     finally:
         signal.signal(signal.SIGTERM, old)
+        if prev_slack is not None:
+            set_timer_slack(prev_slack)
         if prev_sched is not None:  # called in-process (tests, a Python caller): the thread's policy as it was
             from mdteleop.rt.loop import restore_scheduler
 

@@ -201,28 +201,15 @@ class _Channel:
         self.loss = GilbertElliottLoss.from_mean(imp.loss, imp.burst_len, rl) if imp.burst_len is not None else BernoulliLoss(imp.loss, rl)
         self.rng_dup = random.Random(f"mdteleop-relay:{seed}:{name}:duplicate")
         self.rng_delay = random.Random(f"mdteleop-relay:{seed}:{name}:delay")
+        self._lossy = imp.loss > 0.0
         self.last_release_ns = 0
-        self.in_flight = 0
         self.max_queue = max_queue
-        # datagrams in flight as (release ns, arrival ns, data): in order their release times never
+        # the datagrams in flight as (release ns, arrival ns, data): in order their release times never
         # decrease, so a FIFO holds them; with reordering a heap (an order number breaks ties)
         self.queue: deque | list = [] if imp.reorder else deque()
         self._order = 0
         # the earliest a datagram arriving now can be due, after now [ns] (the jitter may take it to 0)
         self.min_delay_ns = 0 if imp.jitter_s > 0.0 else int(round(imp.delay_s * 1e9))
-
-    def push(self, release_ns: int, arrived_ns: int, data: bytes | bytearray) -> None:
-        if self.imp.reorder:
-            self._order += 1
-            heapq.heappush(self.queue, (release_ns, self._order, arrived_ns, data))  # type: ignore[arg-type]
-        else:
-            self.queue.append((release_ns, arrived_ns, data))  # type: ignore[union-attr]
-
-    def pop(self) -> tuple:
-        if self.imp.reorder:
-            t, _, arrived, data = heapq.heappop(self.queue)  # type: ignore[arg-type]
-            return t, arrived, data
-        return self.queue.popleft()  # type: ignore[union-attr]
 
     def next_release_ns(self) -> int | None:
         return self.queue[0][0] if self.queue else None
@@ -251,34 +238,53 @@ class _Channel:
         return t if self.imp.reorder or t > self.last_release_ns else self.last_release_ns
 
     def delay_ns(self) -> int:
-        d = self.imp.delay_s
-        if self.imp.jitter_s > 0.0:
-            d += self.imp.jitter_s * self.rng_delay.gauss(0.0, 1.0)
+        """One delay sample [ns]: ``delay_s + jitter_s * N(0, 1)``, clipped at 0."""
+        if self.imp.jitter_s <= 0.0:
+            return self.min_delay_ns
+        d = self.imp.delay_s + self.imp.jitter_s * self.rng_delay.gauss(0.0, 1.0)
         return int(round(max(0.0, d) * 1e9))
 
-    def schedule(self, now_ns: int) -> list[int]:
-        """Release times [ns] of the copies of a datagram that arrived at ``now_ns`` (empty: dropped)."""
-        self.stats.received += 1
-        if self.loss.lost():
-            self.stats.lost += 1
-            return []
+    def admit(self, arrived_ns: int, data: bytes | bytearray) -> None:
+        """Queue the copies of a datagram that arrived at ``arrived_ns`` [ns] (none: dropped).
+
+        Loss first, then duplication, then each copy's delay, each from its own stream; a
+        random stream is not drawn from where its probability is 0 (the outcome is the same).
+        """
+        st = self.stats
+        st.received += 1
+        if self._lossy and self.loss.lost():
+            st.lost += 1
+            return
         copies = 1
         if self.imp.duplicate > 0.0 and self.rng_dup.random() < self.imp.duplicate:
             copies = 2
-            self.stats.duplicated += 1
-        out = []
+            st.duplicated += 1
+        q = self.queue
         for _ in range(copies):
-            t = now_ns + self.delay_ns()
-            if not self.imp.reorder:
-                t = max(t, self.last_release_ns)
+            t = arrived_ns + self.delay_ns()
+            if self.imp.reorder:
+                if len(q) >= self.max_queue:
+                    st.overflow += 1
+                    continue
+                self._order += 1
+                heapq.heappush(q, (t, self._order, arrived_ns, data))  # type: ignore[arg-type]
+            else:
+                if t < self.last_release_ns:
+                    t = self.last_release_ns
                 self.last_release_ns = t
-            if self.in_flight >= self.max_queue:
-                self.stats.overflow += 1
-                continue
-            self.in_flight += 1
-            self.stats.max_queue = max(self.stats.max_queue, self.in_flight)
-            out.append(t)
-        return out
+                if len(q) >= self.max_queue:
+                    st.overflow += 1
+                    continue
+                q.append((t, arrived_ns, data))
+            if len(q) > st.max_queue:
+                st.max_queue = len(q)
+
+    def pop(self) -> tuple:
+        """The next datagram in flight: (release ns, arrival ns, data)."""
+        if self.imp.reorder:
+            t, _, arrived, data = heapq.heappop(self.queue)  # type: ignore[arg-type]
+            return t, arrived, data
+        return self.queue.popleft()  # type: ignore[union-attr]
 
 
 class Relay:
@@ -361,6 +367,7 @@ class Relay:
             self._server_sock.close()
             raise
         self.client: Address | None = None
+        self._client_raw: tuple | None = None  # the client's address as recvfrom gives it
         self._client_last_ns = 0
         self._client_idle_ns = int(client_idle_s * 1e9)
         self._fwd = _Channel(self.forward_imp, self.seed, "forward", max_queue)
@@ -398,6 +405,7 @@ class Relay:
         buf = self._buf
         ch = self._fwd if direction == 0 else self._bwd
         kernel = self._kernel_ts
+        client_raw = self._client_raw
         if kernel:
             # wall clock -> perf_counter_ns, sampled once per read (two clock reads, ~0.1 µs apart)
             offset = _realtime_ns() - time.perf_counter_ns()
@@ -423,6 +431,10 @@ class Relay:
                 elif arrived > now_ns:  # it came during this read, or the wall clock stepped back
                     arrived = min(arrived, time.perf_counter_ns())
             if direction == 0:
+                if addr == client_raw:  # the client again (as the socket gives it: no new tuple)
+                    self._client_last_ns = arrived
+                    ch.admit(arrived, buf[:n])
+                    continue
                 a = (addr[0], addr[1])
                 if self.client is None or (a != self.client and arrived - self._client_last_ns > self._client_idle_ns):
                     self.client = a
@@ -431,21 +443,18 @@ class Relay:
                     self.stats.foreign += 1
                     continue
                 self._client_last_ns = arrived
+                client_raw = self._client_raw = addr
             elif self.client is None:
                 self.stats.foreign += 1  # nobody to deliver to yet
                 continue
-            times = ch.schedule(arrived)
-            if times:
-                data = bytes(buf[:n])
-                for t in times:
-                    ch.push(t, arrived, data)
+            ch.admit(arrived, buf[:n])  # the slice is the datagram's own copy
 
     def _release(self, now_ns: int) -> None:
         for direction, ch in ((0, self._fwd), (1, self._bwd)):
             q = ch.queue
+            pop = q.popleft if isinstance(q, deque) else ch.pop
             while q and q[0][0] <= now_ns:
-                t, arrived, data = ch.pop()
-                ch.in_flight -= 1
+                t, arrived, data = pop()
                 try:
                     if direction == 0:
                         self._server_sock.send(data)

@@ -29,10 +29,12 @@ stations SCHED_FIFO 50, the relay 40, when granted: root or ``CAP_SYS_NICE``/``u
 
     python benchmarks/bench_rt.py [--seconds 3] [--realtime] [--disable-gc] [--log-rate 1000]
                                   [--only TEXT] [--rates 1000,4000]
-    python benchmarks/bench_rt.py --processes 60 [--rate 4000] [--pin]
+    python benchmarks/bench_rt.py --processes 60 [--rate 4000] [--pin] [--rt-runtime US]
 
 ``--realtime`` asks for SCHED_FIFO (needs CAP_SYS_NICE / an rtprio limit); figures from a
-shared or virtual machine include its scheduler stalls.
+shared or virtual machine include its scheduler stalls. ``--rt-runtime US`` sets the kernel's
+real-time throttling limit for the ``--processes`` run and restores it afterwards (root; see
+:class:`RtRuntime`): it is never changed without it.
 """
 
 from __future__ import annotations
@@ -291,6 +293,56 @@ class _CpuSampler:
                 if self.last[n][0] - t0 > 1.0}
 
 
+RT_RUNTIME = Path("/proc/sys/kernel/sched_rt_runtime_us")
+RT_PERIOD = Path("/proc/sys/kernel/sched_rt_period_us")
+
+
+class RtRuntime:
+    """Sets the kernel's real-time throttling limit (``sched_rt_runtime_us``) for the run of a
+    ``with`` block and puts the previous value back at its end (also on an error or Ctrl-C; not
+    if the process is killed, then write it back by hand).
+
+    The kernel lets the SCHED_FIFO/RR threads of a CPU run ``sched_rt_runtime_us`` of every
+    ``sched_rt_period_us`` (950,000 of 1,000,000 µs by default) and stops all of them for the
+    rest of the period when they used it up: with OP, TOP and relay at SCHED_FIFO on two cores,
+    a stall of ~50 ms. ``-1`` lifts the limit (and with it the protection against a real-time
+    thread that never sleeps); needs root. ``value`` None: nothing is read or changed.
+    """
+
+    def __init__(self, value: int | None) -> None:
+        self.value = value
+        self.previous: int | None = None
+
+    @staticmethod
+    def check(value: int) -> str | None:
+        """Why ``value`` [µs] cannot be set here (None: it can)."""
+        try:
+            period = int(RT_PERIOD.read_text())
+        except OSError as e:
+            return f"--rt-runtime {value}: {RT_PERIOD} cannot be read ({e.strerror})"
+        if not (value == -1 or 0 <= value <= period):
+            return f"--rt-runtime {value}: not -1 or 0..{period} us (sched_rt_period_us)"
+        if not os.access(RT_RUNTIME, os.W_OK):
+            return f"--rt-runtime {value}: {RT_RUNTIME} is not writable (needs root)"
+        return None
+
+    def __enter__(self) -> RtRuntime:
+        if self.value is not None:
+            self.previous = int(RT_RUNTIME.read_text())
+            try:
+                RT_RUNTIME.write_text(f"{self.value}\n")
+            except OSError as e:  # e.g. EBUSY: a cgroup holds real-time runtime the value would not cover
+                print(f"--rt-runtime {self.value}: {RT_RUNTIME} refused it ({e.strerror})", file=sys.stderr)
+                raise SystemExit(2) from None
+            print(f"sched_rt_runtime_us {self.previous} -> {self.value} for this run")
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self.previous is not None:
+            RT_RUNTIME.write_text(f"{self.previous}\n")
+            print(f"sched_rt_runtime_us restored to {int(RT_RUNTIME.read_text())}")
+
+
 def bench_processes(seconds: float, rate_hz: float, pin: bool = False) -> None:
     """``mdteleop top``, ``relay`` and ``op`` as three processes at ``rate_hz`` for one trial of
     ``seconds``, with MCAP logs; prints each station's loop statistics. ``pin``: the OP (with its
@@ -390,11 +442,21 @@ def main() -> None:
                     help="run top, relay and op as processes for one trial of SECONDS instead")
     ap.add_argument("--rate", type=float, default=RATE_4KHZ, help="control rate of --processes [Hz]")
     ap.add_argument("--pin", action="store_true", help="--processes: OP on the first CPU, TOP on the second")
+    ap.add_argument("--rt-runtime", type=int, default=None, metavar="US",
+                    help="--processes: set /proc/sys/kernel/sched_rt_runtime_us to US (-1: no real-time "
+                         "throttling) for the run and restore it afterwards (root)")
     ap.add_argument("--only", default=None, help="run only the loop cases whose name contains this text")
     ap.add_argument("--rates", default="1000,4000", help="loop cases' rates, comma-separated, each 1000 or 4000 [Hz]")
     a = ap.parse_args()
+    if a.rt_runtime is not None:
+        if a.processes is None:
+            ap.error("--rt-runtime applies to --processes only")
+        why = RtRuntime.check(a.rt_runtime)
+        if why is not None:
+            ap.error(why)
     if a.processes is not None:
-        bench_processes(a.processes, a.rate, a.pin)
+        with RtRuntime(a.rt_runtime):
+            bench_processes(a.processes, a.rate, a.pin)
         return
     try:
         rates = [float(r) for r in a.rates.split(",")]

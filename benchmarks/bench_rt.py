@@ -424,7 +424,8 @@ def bench_processes(seconds: float, rate_hz: float, pin: bool = False) -> None:
                   f"{st['lateness_p99_us']:.1f} us, longest gap {st.get('gap_max_ms', float('nan')):.2f} ms, "
                   f"shortest interval {st.get('interval_min_us', float('nan')):.1f} us (period {1e6 / rate_hz:.0f} us), "
                   f"longest burst {st.get('burst_max', 'n/a')}, busy-wait margin at the end "
-                  f"{st.get('spin_us', float('nan')):.1f} us, SCHED_FIFO {'yes' if st.get('realtime') else 'no'}")
+                  f"{st.get('spin_us', float('nan')):.1f} us, busy-wait {st.get('busy_wait_us', float('nan')):.1f} "
+                  f"us/tick, SCHED_FIFO {'yes' if st.get('realtime') else 'no'}")
         # what the processes took of the machine while the trial ran (a 2-core machine has 200 %)
         print("  CPU [% of one core]: " + ", ".join(f"{n} {100.0 * v:.1f}" for n, v in sorted(shares.items()))
               + f"; sum {100.0 * sum(shares.values()):.1f} of {100 * (os.cpu_count() or 1)}")

@@ -214,3 +214,11 @@ def test_timer_slack_is_set_for_the_loop_and_restored():
     L.RtLoop(lambda t, k: seen.append(L.set_timer_slack(L.TIMER_SLACK_NS)) or False, 1000.0).run(0.1)
     assert seen == [L.TIMER_SLACK_NS]  # inside the loop the thread's slack is 1 µs
     assert L.set_timer_slack(before) == 50_000  # and afterwards the one it had before
+
+
+def test_busy_wait_per_tick_is_measured():
+    # no margin: the loop sleeps to the deadline and starts the tick at once
+    assert L.RtLoop(lambda t, k: None, 1000.0, spin_s=0.0).run(0.1).busy_wait_us < 20.0
+    # a 500 µs margin: it wakes ~500 µs early (less the sleep's overshoot) and spins the rest
+    st = L.RtLoop(lambda t, k: None, 1000.0, spin_s=500e-6).run(0.1)
+    assert 250.0 < st.busy_wait_us <= 520.0, st.busy_wait_us

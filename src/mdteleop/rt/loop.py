@@ -153,6 +153,7 @@ class LoopStats:
     interval_min_us: float = float("nan")  # shortest time between two callback starts [us]
     burst_max: int = 0  # longest run of consecutive callbacks started < half a period apart: no burst after a stall
     spin_us: float = float("nan")  # the busy-wait margin at the end [us] (fixed, or adapted to the sleep overshoot)
+    busy_wait_us: float = float("nan")  # mean busy-wait per tick [us] (from the wake-up to the deadline): its CPU
 
     def as_dict(self) -> dict:
         return asdict(self)
@@ -283,6 +284,7 @@ class RtLoop:
         self._burst_max = 0
         self._margin = SpinMargin(self.spin_ns, self.max_spin_ns) if self.adaptive else None
         self._spin_now_ns = self.spin_ns
+        self._spun_ns = 0  # time spent busy-waiting [ns], all ticks
         self._njit = 0
         self._elapsed_ns = 0
         self._rt_granted = False
@@ -343,6 +345,7 @@ class RtLoop:
                 if end_k is not None and k >= end_k:
                     break
                 remaining = deadline - now
+                woke = now
                 if remaining > spin:
                     sleep((remaining - spin) * 1e-9)
                     woke = clock()
@@ -353,6 +356,7 @@ class RtLoop:
                 while clock() < deadline:
                     pass
                 start = clock()
+                self._spun_ns += start - woke
                 keep = tick((deadline - t0) * 1e-9, k)
                 end = clock()
                 i = self.ticks % n
@@ -432,6 +436,7 @@ class RtLoop:
             interval_min_us=self._min_interval * 1e-3 if mj else float("nan"),
             burst_max=self._burst_max,
             spin_us=self.spin_us,
+            busy_wait_us=self._spun_ns * 1e-3 / self.ticks if self.ticks else float("nan"),
         )
 
 

@@ -42,6 +42,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import subprocess
 import sys
 import tempfile
@@ -343,6 +344,23 @@ class RtRuntime:
             print(f"sched_rt_runtime_us restored to {int(RT_RUNTIME.read_text())}")
 
 
+_SUMMARY = re.compile(
+    r"(?P<ticks>\d+) ticks, (?P<missed>\d+) missed, (?P<overruns>\d+) overruns;.*lateness p99 (?P<lateness_p99_us>[\d.]+) "
+    r".*step cost p50 (?P<cost_p50_us>[\d.]+) p99 (?P<cost_p99_us>[\d.]+) us; longest gap (?P<gap_max_ms>[\d.]+) ms, "
+    r"shortest interval (?P<interval_min_us>[\d.]+) us, longest burst (?P<burst_max>\d+)")
+
+
+def _summary_stats(text: str, station: str) -> dict:
+    """The loop statistics in a station's last ``LoopStats.summary()`` line on stderr ({}: none)."""
+    for line in reversed(text.splitlines()):
+        m = _SUMMARY.search(line) if line.startswith(f"{station}: ") else None
+        if m:
+            d = {k: (int(v) if k in ("ticks", "missed", "overruns", "burst_max") else float(v)) for k, v in m.groupdict().items()}
+            d["realtime"] = line.rstrip().endswith("SCHED_FIFO")
+            return d
+    return {}
+
+
 def bench_processes(seconds: float, rate_hz: float, pin: bool = False) -> None:
     """``mdteleop top``, ``relay`` and ``op`` as three processes at ``rate_hz`` for one trial of
     ``seconds``, with MCAP logs; prints each station's loop statistics. ``pin``: the OP (with its
@@ -407,6 +425,11 @@ def bench_processes(seconds: float, rate_hz: float, pin: bool = False) -> None:
             raise SystemExit("the OP wrote no result")
         res = json.loads((d / "op.json").read_text())
         top_stats = read_mcap(d / "top.mcap", ["/rt/stats"]).get("/rt/stats", [{}])[-1]
+        if "ticks" not in top_stats:
+            # a log writer that did not keep up may drop the final record: the TOP's summary line has the counts
+            top_stats = _summary_stats((d / "top.err").read_text(errors="replace"), "top")
+            if top_stats:
+                print("the TOP's log has no /rt/stats (its writer dropped messages): its figures from its summary line")
         if not res["runtime"]["valid"] or "ticks" not in top_stats:  # say why: the stations' own lines
             print(f"invalid trial: {res['runtime'].get('invalid_reason')}; TOP exit status {procs[0].returncode}")
             for name in ("top", "relay", "op"):

@@ -1,7 +1,7 @@
 import numpy as np
 
 from mdteleop.core.messages import MSG_LEN
-from mdteleop.sim.channel import ChannelBuffers, channel_deliver, channel_params, channel_send
+from mdteleop.sim.channel import ChannelBuffers, channel_deliver, channel_params, channel_send, channel_take
 
 
 def _run(params, n=20000, seed=0, send_every=1):
@@ -90,3 +90,23 @@ def test_trial_packet_counts_are_distinct_packets_and_every_loss():
         assert 0 <= in_flight <= 0.1 * 1000 + 20  # about one one-way delay of packets at 1 kHz
         assert c["duplicated"] > 50 and c["overflow"] == 0
         assert abs(c["lost"] / c["sent"] - 0.1) < 0.03
+
+
+def test_rows_taken_in_place_stay_valid_while_the_tick_sends():
+    """channel_take hands out the slot's rows without a copy: every send of the same tick, with
+    any delay and with every slot of the wheel full (spilling as far as it can), must land
+    elsewhere, so the rows read in place are those delivered."""
+    b = ChannelBuffers(channel_params(0.004, 0.001, jitter_s=0.003, duplicate=0.3), slot_capacity=2)
+    rng = np.random.default_rng(3)
+    row = np.zeros((1, MSG_LEN))
+    w = b.wheel.shape[0]
+    for k in range(6 * w):
+        slot, n = channel_take(b.st, b.wheel, b.count, k)
+        before = b.wheel[slot, :n].copy()
+        for j in range(5):  # more than the wheel holds per tick: the spill reaches its end
+            row[0, 1] = 10 * k + j
+            channel_send(b.p, b.st, b.wheel, b.count, rng, k, row, 0)
+        assert b.count[slot] == 0
+        np.testing.assert_array_equal(b.wheel[slot, :n], before)
+        assert all(0 <= (k - r[1] // 10) < w for r in before)
+    assert b.st[0]["overflow"] > 0  # the spill did run to the last slot

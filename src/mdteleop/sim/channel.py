@@ -160,10 +160,26 @@ def channel_send(p, st, wheel, count, rng, tick: int, src: np.ndarray, i: int) -
 
 
 @njit(cache=True, error_model="numpy", inline="always")
-def channel_deliver(st, wheel, count, tick: int, inbox: np.ndarray, n_in: int) -> int:
-    """Move the packets due at ``tick`` to ``inbox`` from row ``n_in``; returns the new count."""
+def channel_take(st, wheel, count, tick: int) -> tuple[int, int]:
+    """The packets due at ``tick``, read in place: returns (slot, n), the packets being rows
+    ``wheel[slot, :n]``, counted as delivered and their slot emptied.
+
+    The rows stay valid until the end of ``tick``: a send at ``tick`` or later enqueues at
+    ``tick + 1`` to ``tick + W - 1`` at the latest (:func:`channel_send`), never in this slot,
+    so a station may read them where they lie, with no copy into an inbox.
+    """
     slot = tick & (wheel.shape[0] - 1)  # tick % W (see _enqueue)
     c = count[slot]
+    count[slot] = 0
+    st[0].delivered += c
+    return slot, c
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def channel_deliver(st, wheel, count, tick: int, inbox: np.ndarray, n_in: int) -> int:
+    """Move the packets due at ``tick`` to ``inbox`` from row ``n_in``; returns the new count
+    (a packet beyond the inbox's capacity is counted as ``overflow``)."""
+    slot, c = channel_take(st, wheel, count, tick)
     for i in range(c):
         if n_in >= inbox.shape[0]:
             st[0].overflow += 1
@@ -171,6 +187,4 @@ def channel_deliver(st, wheel, count, tick: int, inbox: np.ndarray, n_in: int) -
         for j in range(wheel.shape[2]):
             inbox[n_in, j] = wheel[slot, i, j]
         n_in += 1
-    count[slot] = 0
-    st[0].delivered += c
     return n_in

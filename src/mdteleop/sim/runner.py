@@ -135,8 +135,8 @@ def _record(rec, k: int, t: float, dt: float, ops, tps, ws, os_) -> None:
 @njit(cache=True, error_model="numpy", _nrt=False)
 def _loop(
     n_ticks: int, dt: float, settle_ticks: int,
-    op_st, op_p, kmap, hist, op_in, op_out,
-    top_st, top_p, cells, rls, fitbuf, geom, top_in, top_out,
+    op_st, op_p, kmap, hist, op_out,
+    top_st, top_p, cells, rls, fitbuf, geom, top_out,
     w_st, w_p, env_k, cam_q, ranges, frame,
     o_st, o_p, targets, categories, results, perc_buf,
     ch_p0, ch_s0, ch_w0, ch_c0, ch_p1, ch_s1, ch_w1, ch_c1,
@@ -148,26 +148,32 @@ def _loop(
     wq = w_p[0]
     os_ = o_st[0]
     ops = op_st[0]
+    op_q = op_p[0]
     tps = top_st[0]
     done_tick = -1
     record = rec.shape[0] > 0
     k = 0
     while k < n_ticks:
         t = k * dt
-        # 1. deliveries
-        n_op = 0
-        n_op = C.channel_deliver(ch_s1, ch_w1, ch_c1, k, op_in, n_op)
-        n_op = C.channel_deliver(ch_s2, ch_w2, ch_c2, k, op_in, n_op)
-        n_op = C.channel_deliver(ch_s3, ch_w3, ch_c3, k, op_in, n_op)
-        n_top = C.channel_deliver(ch_s0, ch_w0, ch_c0, k, top_in, 0)
+        # 1. deliveries, read in place (C.channel_take): the rows of tick k's slots stay as
+        # they are until the tick ends, since no send of this tick enqueues in them
+        sl1, n1 = C.channel_take(ch_s1, ch_w1, ch_c1, k)
+        sl2, n2 = C.channel_take(ch_s2, ch_w2, ch_c2, k)
+        sl3, n3 = C.channel_take(ch_s3, ch_w3, ch_c3, k)
+        sl0, n_top = C.channel_take(ch_s0, ch_w0, ch_c0, k)
         # the device reading and slave state of tick k, as the stations see them, are recorded
         # (the integrations below move them on to k + 1)
         if record:
             rec[k, R_XM], rec[k, R_XM + 1], rec[k, R_XM + 2] = ws.xm_x, ws.xm_y, ws.xm_z
             rec[k, R_VM], rec[k, R_VM + 1], rec[k, R_VM + 2] = ws.vm_x, ws.vm_y, ws.vm_z
-        # 2. OP
-        n_out = OPS.op_step(op_st, op_p, kmap, hist, op_in, n_op, op_out,
-                            ws.xm_x, ws.xm_y, ws.xm_z, ws.vm_x, ws.vm_y, ws.vm_z, t)
+        # 2. OP: op_step with its messages in the order one inbox held them (telemetry, model,
+        # video); only model updates change the model, so the model stream's op_receive gives
+        # the number applied and the plane before them
+        OPS.op_receive(ops, op_q, kmap, ch_w1[sl1], n1, t)
+        n_upd, onx, ony, onz, od = OPS.op_receive(ops, op_q, kmap, ch_w2[sl2], n2, t)
+        OPS.op_receive(ops, op_q, kmap, ch_w3[sl3], n3, t)
+        n_out = OPS.op_control(op_st, op_p, kmap, hist, n_upd, onx, ony, onz, od, op_out,
+                               ws.xm_x, ws.xm_y, ws.xm_z, ws.vm_x, ws.vm_y, ws.vm_z, t)
         for i in range(n_out):
             _send(int(op_out[i, M.F_TYPE]), op_out, i, ch_p0, ch_s0, ch_w0, ch_c0, ch_p1, ch_s1, ch_w1, ch_c1,
                   ch_p2, ch_s2, ch_w2, ch_c2, ch_p3, ch_s3, ch_w3, ch_c3, rng_c0, rng_c1, rng_c2, rng_c3, k)
@@ -176,7 +182,7 @@ def _loop(
                                ops.fx, ops.fy, ops.fz, ops.video_contact != 0, ops.video_x, ops.video_y, ops.video_z, t)
         # 4. sensors, camera, TOP
         fsx, fsy, fsz, ready = W.sense_all(ws, wq, geom, rng_w, k, ranges, cam_q, frame)
-        n_out = TOPS.top_step(top_st, top_p, cells, rls, fitbuf, geom, top_in, n_top, top_out,
+        n_out = TOPS.top_step(top_st, top_p, cells, rls, fitbuf, geom, ch_w0[sl0], n_top, top_out,
                               ws.xs_x, ws.xs_y, ws.xs_z, ws.vs_x, ws.vs_y, ws.vs_z,
                               fsx, fsy, fsz, ranges, frame, ready, t)
         for i in range(n_out):
@@ -441,7 +447,6 @@ def run_trial(sc: Scenario, record: bool = True) -> TrialResult:
     op_st = OPS.new_op_state()
     hist = new_history(OPS.history_length(pr["op"], sc.network.round_trip_s + sc.top.measuring_time_s
                                           + sc.op.margin_s + sc.op.video_extra_s + 0.5))
-    op_in = np.zeros((512, M.MSG_LEN))
     op_out = np.zeros((OPS.OP_OUTBOX, M.MSG_LEN))
     # TOP
     top_st = TOPS.new_top_state()
@@ -449,7 +454,6 @@ def run_trial(sc: Scenario, record: bool = True) -> TrialResult:
     rls = new_rls()
     fitbuf = np.zeros((64, 3))
     geom = _SENSOR_GEOMETRY.copy()
-    top_in = np.zeros((512, M.MSG_LEN))
     top_out = np.zeros((TOPS.outbox_rows(n_areas), M.MSG_LEN))
     # world
     start = pr["start"]
@@ -475,8 +479,8 @@ def run_trial(sc: Scenario, record: bool = True) -> TrialResult:
     for c in chans:
         cargs += [c.p, c.st, c.wheel, c.count]
     n_run = _loop(n_ticks, dt, int(round(0.2 / dt)),
-                  op_st, pr["op"], kmap, hist, op_in, op_out,
-                  top_st, pr["top"], cells, rls, fitbuf, geom, top_in, top_out,
+                  op_st, pr["op"], kmap, hist, op_out,
+                  top_st, pr["top"], cells, rls, fitbuf, geom, top_out,
                   w_st, pr["world"], env_k, cam_q, ranges, frame,
                   o_st, pr["operator"], targets, categories, results, perc_buf,
                   *cargs, *streams, summ, rec)

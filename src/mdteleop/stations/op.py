@@ -188,14 +188,31 @@ def op_step(
 
     Reads ``inbox[:n_in]`` (message rows), writes the force to ``st`` fields fx, fy, fz
     [N] and the outgoing messages to ``outbox``; returns how many were written.
+    ``op_receive`` then ``op_control``.
+    """
+    # --- model updates, telemetry (delay estimate), video
+    n_upd, onx, ony, onz, od = op_receive(st[0], p[0], kmap, inbox, n_in, t_s)
+    return op_control(st, p, kmap, hist, n_upd, onx, ony, onz, od, outbox, xmx, xmy, xmz, vmx, vmy, vmz, t_s)
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def op_control(
+    st: np.ndarray, p: np.ndarray, kmap: np.ndarray, hist: np.ndarray,
+    n_upd: int, onx: float, ony: float, onz: float, od: float, outbox: np.ndarray,
+    xmx: float, xmy: float, xmz: float, vmx: float, vmy: float, vmz: float,
+    t_s: float,
+) -> int:
+    """The rest of an OP tick after ``op_receive`` of this tick's messages (``op_step``):
+    displacement (Eqs. 3-4), rendering (Eq. 1), link supervision, passivity observer and the
+    outgoing command. ``n_upd`` and the plane before the updates (``onx, ony, onz, od``) are
+    what ``op_receive`` returned (summed / the first, when the messages came in several
+    calls, as the simulator's loop reads each channel's rows in place). Returns the number of
+    rows written to ``outbox``.
     """
     s = st[0]
     q = p[0]
     s.t_s = t_s
     s.tick += 1
-
-    # --- model updates, telemetry (delay estimate), video
-    n_upd, onx, ony, onz, od = op_receive(s, q, kmap, inbox, n_in, t_s)
 
     # --- master history and model displacement (Eqs. 3-4, SPEC §2.4)
     s.hist_head, s.hist_count = history_push(hist, s.hist_head, s.hist_count, t_s, xmx, xmy, xmz)

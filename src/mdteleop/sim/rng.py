@@ -20,15 +20,15 @@ real-time sides, the MuJoCo world) is written once.
 from __future__ import annotations
 
 import numpy as np
+from llvmlite import ir
 from numba import njit, types
-from numba.extending import overload
+from numba.extending import intrinsic, overload
 from numba.np.random._constants import fi_double, ki_double, wi_double, ziggurat_nor_inv_r, ziggurat_nor_r
 
 STREAMS = 6  # channels 0-3, world sensors, operator (the order of sim.runner)
 STATE_WORDS = 4  # state high, state low, increment high, increment low
 
 _U = np.uint64
-_M32 = _U(0xFFFFFFFF)
 _S32 = _U(32)
 # PCG64's default 128-bit multiplier (numpy pcg64.h, PCG_DEFAULT_MULTIPLIER_128)
 _MUL_HI = _U(2549297995355413924)
@@ -44,16 +44,23 @@ _POOL = 4
 _MASK = 0xFFFFFFFF
 
 
-@njit(cache=True)
-def _mulhi(a, b):
-    """High 64 bits of the 128-bit product of two uint64."""
-    a_lo, a_hi = a & _M32, a >> _S32
-    b_lo, b_hi = b & _M32, b >> _S32
-    lolo = a_lo * b_lo
-    hilo = a_hi * b_lo
-    lohi = a_lo * b_hi
-    cross = (lolo >> _S32) + (hilo & _M32) + lohi
-    return a_hi * b_hi + (hilo >> _S32) + (cross >> _S32)
+@intrinsic
+def _mulhi(typingctx, a, b):
+    """High 64 bits of the 128-bit product of two uint64.
+
+    As LLVM's 128-bit multiplication (one ``mul`` instruction on x86-64), not four 32-bit
+    partial products: exact integer arithmetic either way, so the same bits, at a quarter of
+    the multiplications on the chain every draw waits for.
+    """
+    if a != types.uint64 or b != types.uint64:
+        return None
+
+    def codegen(context, builder, signature, args):
+        i128 = ir.IntType(128)
+        p = builder.mul(builder.zext(args[0], i128), builder.zext(args[1], i128))
+        return builder.trunc(builder.lshr(p, ir.Constant(i128, 64)), ir.IntType(64))
+
+    return types.uint64(types.uint64, types.uint64), codegen
 
 
 @njit(cache=True)
@@ -85,19 +92,26 @@ def next_double(st) -> float:
 
 
 @njit(cache=True)
-def _standard_normal(st) -> float:
-    """numba's ``random_standard_normal`` (numpy's 256-layer ziggurat) on a PCG64 stream."""
+def _layer(r):
+    """A draw's ziggurat layer, magnitude and value from one 64-bit output ``r``."""
+    idx = r & _U(0xFF)
+    r >>= _U(8)
+    sign = r & _U(1)
+    rabs = (r >> _U(1)) & _U(0x000FFFFFFFFFFFFF)
+    # rabs < 2**52 and the table's integers too: as int64 they convert and compare exactly as
+    # the unsigned value does (numba compares uint64 with int64 through float64), with a
+    # signed conversion instead of the longer unsigned one
+    x = np.int64(rabs) * wi_double[idx]
+    if sign & _U(1):
+        x = -x
+    return idx, rabs, x
+
+
+@njit(cache=True)
+def _normal_tail(st, idx, rabs, x) -> float:
+    """The rest of :func:`_standard_normal` for a draw outside its layer's rectangle (about
+    1 draw in 100): the tail (layer 0) or the wedge test, else new draws until one is taken."""
     while True:
-        r = next_uint64(st)
-        idx = r & _U(0xFF)
-        r >>= _U(8)
-        sign = r & _U(1)
-        rabs = (r >> _U(1)) & _U(0x000FFFFFFFFFFFFF)
-        x = rabs * wi_double[idx]
-        if sign & _U(1):
-            x = -x
-        if rabs < ki_double[idx]:
-            return x
         if idx == 0:
             while True:
                 xx = -ziggurat_nor_inv_r * np.log1p(-next_double(st))
@@ -108,6 +122,19 @@ def _standard_normal(st) -> float:
                     return ziggurat_nor_r + xx
         elif ((fi_double[idx - 1] - fi_double[idx]) * next_double(st) + fi_double[idx]) < np.exp(-0.5 * x * x):
             return x
+        idx, rabs, x = _layer(next_uint64(st))
+        if np.int64(rabs) < ki_double[idx]:
+            return x
+
+
+@njit(cache=True)
+def _standard_normal(st) -> float:
+    """numba's ``random_standard_normal`` (numpy's 256-layer ziggurat) on a PCG64 stream:
+    the common case (inside the layer's rectangle) here, the rest in :func:`_normal_tail`."""
+    idx, rabs, x = _layer(next_uint64(st))
+    if np.int64(rabs) < ki_double[idx]:
+        return x
+    return _normal_tail(st, idx, rabs, x)
 
 
 def draw_random(rng) -> float:

@@ -226,3 +226,23 @@ def test_fixed_layouts_keep_every_text_inside_and_apart(trials, tmp_path, monkey
             assert not box.overlaps(other), f"{t.get_text()!r} overlaps {u.get_text()!r}"
         for ax in fig.axes:  # and no label lies on a plotting area
             assert not box.overlaps(ax.bbox), f"{t.get_text()!r} lies on an axes: {box}"
+
+
+def test_report_keeps_the_heap_before_it_out_of_the_collector_and_restores_it(trials, tmp_path, monkeypatch):
+    import gc
+
+    df_a, _ = trials
+    seen = []
+    monkeypatch.setattr(markdown, "FIGURE_WORKERS", 1)  # figures drawn here, where we look
+    real = markdown.figure_compromise
+    monkeypatch.setattr(markdown, "figure_compromise",
+                        lambda *a, **k: seen.append(gc.get_freeze_count()) or real(*a, **k))
+    assert gc.get_freeze_count() == 0
+    write_report(tmp_path / "a", df_a)
+    assert seen and seen[0] > 1000 and gc.get_freeze_count() == 0
+    gc.freeze()  # a caller's own freeze is left as it is
+    try:
+        write_report(tmp_path / "b", df_a)
+        assert gc.get_freeze_count() > 1000  # still frozen: not unfrozen by the report
+    finally:
+        gc.unfreeze()

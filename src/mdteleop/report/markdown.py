@@ -9,6 +9,8 @@ directory can be moved or published as is. Quantities are shown in the units peo
 from __future__ import annotations
 
 import concurrent.futures as cf
+import contextlib
+import gc
 import math
 import multiprocessing
 import os
@@ -211,6 +213,30 @@ class _Figures:
         if self._pool is not None:
             self._pool.shutdown(wait=True, cancel_futures=True)
             self._pool = None
+
+
+@contextlib.contextmanager
+def _frozen_heap():
+    """Keep the objects that exist on entry out of the cyclic garbage collector until exit
+    (:func:`gc.freeze`, :func:`gc.unfreeze`).
+
+    A report is written by a process that holds the whole run (trial tables, pandas, the
+    simulator): every full collection during the report walked all of it, in this process
+    (about 0.08 s, during the import of scipy.stats) and in each forked figure worker,
+    which inherits the heap and walked it on its first full collection (0.12-0.15 s
+    each, on the Experiment-A figure's critical path), touching its pages too. Frozen, the
+    collections see only the objects the report makes; none of the frozen ones becomes
+    garbage meanwhile, as they were all alive before. A caller that froze objects itself
+    keeps its freeze (nothing is frozen or unfrozen here then).
+    """
+    if gc.get_freeze_count():
+        yield
+        return
+    gc.freeze()
+    try:
+        yield
+    finally:
+        gc.unfreeze()
 
 
 # --------------------------------------------------------------------------- sections
@@ -604,19 +630,20 @@ def write_report(
                   ""]
     present = [m for f in (df_a, df_b) if f is not None for m in mdt_methods(f)]
     main = "mdt" if "mdt" in present or not present else present[0]
-    figures = _Figures(out / FIGURES_DIR)
-    try:
-        if df_a is not None:
-            lines += _section_a(df_a, out, figures, main)
-        if df_b is not None:
-            lines += _section_b(df_b, out, figures, main)
-        if with_findings:
-            lines += _section_findings(df_a, df_b, main)
-        if main == "mdt" and "mdt-dt" in present:
-            lines += _section_extension(df_a, df_b, out, figures)
-        figures.wait()
-    finally:  # an error here: the figures still drawing are finished, the queued dropped
-        figures.close()
+    with _frozen_heap():
+        figures = _Figures(out / FIGURES_DIR)
+        try:
+            if df_a is not None:
+                lines += _section_a(df_a, out, figures, main)
+            if df_b is not None:
+                lines += _section_b(df_b, out, figures, main)
+            if with_findings:
+                lines += _section_findings(df_a, df_b, main)
+            if main == "mdt" and "mdt-dt" in present:
+                lines += _section_extension(df_a, df_b, out, figures)
+            figures.wait()
+        finally:  # an error here: the figures still drawing are finished, the queued dropped
+            figures.close()
     lines += ["## Operator-model parameters", ""]
     if params_rows is None:
         lines += ["No parameter table was given.", ""]

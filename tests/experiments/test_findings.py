@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -213,3 +214,23 @@ def test_experiment_a_mmt_lead_of_about_td_is_within_a_quarter_of_td():
     inside = verdicts_a(a_frame({d: 1.24 * d for d in TD}, dict.fromkeys(TD, -0.02), PAPER_LIMITS))
     outside = verdicts_a(a_frame({d: 0.74 * d for d in TD}, dict.fromkeys(TD, -0.02), PAPER_LIMITS))
     assert inside["Under MMT"] == "agrees" and outside["Under MMT"] == "disagrees"
+
+
+def test_findings_take_the_results_a_caller_has_computed():
+    from mdteleop.experiments.stats import experiment_b_statistics, pair_rows
+
+    data = Path(__file__).resolve().parents[1] / "data"
+    df_a = pd.read_parquet(data / "reference_a_extended.parquet")
+    df_b = pd.read_parquet(data / "reference_b_extended.parquet")
+    for method in ("mdt", "mdt-dt"):
+        pair_b = pair_rows(df_b, method)
+        given = findings(df_a, df_b, method,
+                         comparison_a=method_comparison_a(df_a, method=method),
+                         statistics_b=experiment_b_statistics(pair_b, methods=("mmt", method)),
+                         proxy_b=preference_proxy(pair_b, method=method))
+        assert given == findings(df_a, df_b, method) and len(given) >= 5
+    # what is passed is what is judged: a p-value changed in the statistics shows up
+    stats = experiment_b_statistics(pair_rows(df_b, "mdt"))
+    changed = findings(None, df_b, statistics_b=stats.assign(p_value=0.5))
+    assert [f["simulation"] for f in changed] != [f["simulation"] for f in findings(None, df_b)]
+    assert any("p = 0.500" in f["simulation"] for f in changed)

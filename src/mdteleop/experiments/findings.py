@@ -207,11 +207,12 @@ def _verdict(directions: list[bool], sizes: list[bool]) -> str:
     return "disagrees"
 
 
-def _findings_a(df_a: pd.DataFrame, method: str = "mdt") -> list[dict[str, str]]:
+def _findings_a(df_a: pd.DataFrame, method: str = "mdt",
+                comparison: pd.DataFrame | None = None) -> list[dict[str, str]]:
     out = []
     label = METHOD_LABELS[method]
     df_a = pair_rows(df_a, method) if "method" in df_a.columns else df_a
-    comparison = method_comparison_a(df_a, method=method)
+    comparison = method_comparison_a(df_a, method=method) if comparison is None else comparison
     mmt = comparison[comparison["variant"] == "MMT"]
     if len(mmt):
         parts = [f"{_ms(r.delay_s)}: {r.asynchrony_s_mean * 1e3:.0f} ms"
@@ -291,13 +292,16 @@ def _rate_finding(perf: pd.DataFrame, stats_b: pd.DataFrame, column: str, metric
         _verdict(direction, size))
 
 
-def _findings_b(df_b: pd.DataFrame, method: str = "mdt") -> list[dict[str, str]]:
+def _findings_b(df_b: pd.DataFrame, method: str = "mdt", stats_b: pd.DataFrame | None = None,
+                proxy: pd.DataFrame | None = None) -> list[dict[str, str]]:
     out = []
     label = METHOD_LABELS[method]
     df_b = pair_rows(df_b, method)
     perf = task_performance(df_b)
-    stats_b = experiment_b_statistics(df_b, methods=("mmt", method))
-    proxy = preference_proxy(df_b, method=method) if has_proxy_inputs(df_b) else pd.DataFrame()
+    if stats_b is None:
+        stats_b = experiment_b_statistics(df_b, methods=("mmt", method))
+    if proxy is None:
+        proxy = preference_proxy(df_b, method=method) if has_proxy_inputs(df_b) else pd.DataFrame()
     if len(proxy):
         above = proxy[proxy["delay_s"] > SMALL_DELAY_S + 1e-12]
         parts = [f"{_ms(r.delay_s)}: {label} {r.mdt_pct:.0f} % ({_p(r.p_value)})"
@@ -348,21 +352,31 @@ def _findings_b(df_b: pd.DataFrame, method: str = "mdt") -> list[dict[str, str]]
 
 
 def findings(df_a: pd.DataFrame | None = None,
-             df_b: pd.DataFrame | None = None, method: str = "mdt") -> list[dict[str, str]]:
+             df_b: pd.DataFrame | None = None, method: str = "mdt", *,
+             comparison_a: pd.DataFrame | None = None,
+             statistics_b: pd.DataFrame | None = None,
+             proxy_b: pd.DataFrame | None = None) -> list[dict[str, str]]:
     """The paper's claims with the simulated numbers and a verdict (see module docstring).
 
     ``method``: the MDT method whose trials stand for the paper's MDT ('mdt', the paper's,
     by default; 'mdt-dt' sets the extension against the same claims); the other one's rows
     are left out. Each entry: ``claim``, ``paper`` (the paper's numbers), ``simulation``
     (ours, with p-values where the paper tests) and ``verdict``.
+
+    A caller that has shown them already passes the results of the same trials, so they
+    are not computed twice: ``comparison_a`` = :func:`method_comparison_a` of ``df_a`` and
+    ``method``, ``statistics_b`` = :func:`~mdteleop.experiments.stats.experiment_b_statistics`
+    of MMT vs ``method`` in ``df_b``, ``proxy_b`` = :func:`preference_proxy` of ``df_b`` and
+    ``method`` (an empty frame when ``df_b`` lacks :data:`PROXY_INPUTS`). Each one left out
+    (None) is computed here.
     """
     if df_a is None and df_b is None:
         raise ValueError("findings needs df_a or df_b")
     out: list[dict[str, str]] = []
     if df_a is not None:
-        out += _findings_a(df_a, method)
+        out += _findings_a(df_a, method, comparison_a)
     if df_b is not None:
-        out += _findings_b(df_b, method)
+        out += _findings_b(df_b, method, statistics_b, proxy_b)
     return out
 
 

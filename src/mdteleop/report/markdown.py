@@ -239,10 +239,46 @@ def _frozen_heap():
         gc.unfreeze()
 
 
+class _Results:
+    """Analyses that more than one section of a report shows, each computed once per
+    report: the MMT-vs-MDT comparison of Experiment A, and the statistics and preference
+    proxy of Experiment B, per MDT method (the sections show them, the findings judge them).
+    """
+
+    def __init__(self, df_a: pd.DataFrame | None, df_b: pd.DataFrame | None) -> None:
+        self._df_a, self._df_b = df_a, df_b
+        self._done: dict[tuple[str, str], Any] = {}
+
+    def _once(self, name: str, method: str, compute) -> Any:
+        key = (name, method)
+        if key not in self._done:
+            self._done[key] = compute()
+        return self._done[key]
+
+    def comparison_a(self, method: str) -> pd.DataFrame:
+        """:func:`method_comparison_a` of MMT vs ``method``."""
+        return self._once("comparison_a", method,
+                          lambda: method_comparison_a(self._df_a, method=method))
+
+    def statistics_b(self, method: str) -> pd.DataFrame:
+        """:func:`experiment_b_statistics` of MMT vs ``method``."""
+        return self._once("statistics_b", method, lambda: experiment_b_statistics(
+            pair_rows(self._df_b, method), methods=("mmt", method)))
+
+    def proxy_b(self, method: str) -> pd.DataFrame:
+        """:func:`preference_proxy` of MMT vs ``method``; empty without its inputs."""
+        def compute() -> pd.DataFrame:
+            if not has_proxy_inputs(self._df_b):
+                return pd.DataFrame()
+            return preference_proxy(pair_rows(self._df_b, method), method=method)
+        return self._once("proxy_b", method, compute)
+
+
 # --------------------------------------------------------------------------- sections
 
 
-def _section_a(df_a: pd.DataFrame, out: Path, figures: _Figures, method: str = "mdt") -> list[str]:
+def _section_a(df_a: pd.DataFrame, out: Path, figures: _Figures, results: _Results,
+               method: str = "mdt") -> list[str]:
     """Experiment A for MMT (limit 0) and one MDT method (rows of the other one left out)."""
     label = METHOD_LABELS[method]
     df_a = pair_rows(df_a, method)
@@ -265,7 +301,7 @@ def _section_a(df_a: pd.DataFrame, out: Path, figures: _Figures, method: str = "
             cells.append(_mean_sd(by_metric.at[metric, "mean"] * scale,
                                   by_metric.at[metric, "sd"] * scale, decimals))
         rows.append(cells)
-    lines += _section_methods_a(df_a, method)
+    lines += _section_methods_a(results, method)
     lines += _section_compromise(df_a, out, figures, method)
     lines += [f"### Mean ± SD per delay, target velocity and shift limit ({label})", "",
               markdown_table(["Td [ms]", "velocity [cm/s]", "limit [cm]", "method", "n",
@@ -284,9 +320,9 @@ def _methods_a_rows(table: pd.DataFrame) -> list[list[Any]]:
     return rows
 
 
-def _section_methods_a(df_a: pd.DataFrame, method: str = "mdt") -> list[str]:
+def _section_methods_a(results: _Results, method: str = "mdt") -> list[str]:
     label = METHOD_LABELS[method]
-    table = method_comparison_a(df_a, method=method)
+    table = results.comparison_a(method)
     return [f"### MMT vs {label} per delay (all velocities pooled)", "",
             f"MMT is the shift limit 0; {label} at the paper's compromise limit for the delay and "
             "at the limit the perceptual cost model predicts (below).", "",
@@ -404,10 +440,11 @@ def _statistics_lines(statistics: pd.DataFrame, methods: tuple[str, str], title:
                            stat_rows), ""]
 
 
-def _proxy_lines(df_b: pd.DataFrame, method: str, title: str) -> list[str]:
+def _proxy_lines(results: _Results, method: str, title: str) -> list[str]:
     label = METHOD_LABELS[method]
-    if has_proxy_inputs(df_b):
-        proxy = preference_proxy(df_b, method=method).set_index("delay_s")
+    proxy = results.proxy_b(method)
+    if len(proxy):
+        proxy = proxy.set_index("delay_s")
     else:  # e.g. a table without the contact metrics: the paper's numbers only
         proxy = pd.DataFrame(columns=["mmt_pct", "mdt_pct", "n_sessions", "p_value"])
     delays_pref = sorted(set(PAPER_TABLE2_PREFERENCE_PCT) | set(proxy.index))
@@ -434,7 +471,8 @@ def _proxy_lines(df_b: pd.DataFrame, method: str, title: str) -> list[str]:
                             "sessions", "p (proxy)"], pref_rows), ""]
 
 
-def _section_b(df_b: pd.DataFrame, out: Path, figures: _Figures, method: str = "mdt") -> list[str]:
+def _section_b(df_b: pd.DataFrame, out: Path, figures: _Figures, results: _Results,
+               method: str = "mdt") -> list[str]:
     """Experiment B for MMT and one MDT method (rows of the other one left out)."""
     label = METHOD_LABELS[method]
     methods = ("mmt", method)
@@ -443,7 +481,7 @@ def _section_b(df_b: pd.DataFrame, out: Path, figures: _Figures, method: str = "
              + ("" if method == "mdt" else " (the extension)"), ""]
     n_subjects = df_b["subject"].nunique() if "subject" in df_b else "n/a"
     lines += [f"{len(df_b)} rounds, {n_subjects} simulated subjects.", ""]
-    statistics = experiment_b_statistics(df_b, methods=methods)
+    statistics = results.statistics_b(method)
     lines += [_figure(figures.draw(figure_experiment_b, df_b, figure_stem(FIGURE_B, method),
                                    statistics=statistics, method=method),
                       out, f"Experiment B, counterpart of Table 3 ({label})"), ""]
@@ -451,7 +489,7 @@ def _section_b(df_b: pd.DataFrame, out: Path, figures: _Figures, method: str = "
                                           "parentheses)" + ("" if method == "mdt" else f", {label}"))
     lines += _statistics_lines(statistics, methods, f"### Statistics per delay (MMT vs {label})")
     lines += _section_both_tests(df_b, method)
-    lines += _proxy_lines(df_b, method, f"### Preference: paper's Table 2 and a simulated PROXY ({label})")
+    lines += _proxy_lines(results, method, f"### Preference: paper's Table 2 and a simulated PROXY ({label})")
     return lines
 
 
@@ -480,8 +518,12 @@ def _section_both_tests(df_b: pd.DataFrame, method: str = "mdt") -> list[str]:
             markdown_table(["Td [ms]", *(_METRIC_LABELS[m] for m in metrics)], rows), ""]
 
 
-def _findings_table(df_a: pd.DataFrame | None, df_b: pd.DataFrame | None, method: str) -> str:
-    items = findings(df_a, df_b, method=method)
+def _findings_table(df_a: pd.DataFrame | None, df_b: pd.DataFrame | None, results: _Results,
+                    method: str) -> str:
+    items = findings(df_a, df_b, method=method,
+                     comparison_a=None if df_a is None else results.comparison_a(method),
+                     statistics_b=None if df_b is None else results.statistics_b(method),
+                     proxy_b=None if df_b is None else results.proxy_b(method))
     return markdown_table(["claim", "paper", "simulation", "verdict"],
                           [[item["claim"], item["paper"], item["simulation"], item["verdict"]]
                            for item in items])
@@ -494,17 +536,17 @@ _VERDICT_RULES = ("Verdicts follow rules fixed in `mdteleop.experiments.findings
                   "tuned to these numbers.")
 
 
-def _section_findings(df_a: pd.DataFrame | None, df_b: pd.DataFrame | None,
+def _section_findings(df_a: pd.DataFrame | None, df_b: pd.DataFrame | None, results: _Results,
                       method: str = "mdt") -> list[str]:
     intro = (f"The paper-protocol numbers: MMT and {METHOD_TITLES[method]}. "
              if method == "mdt" else
              f"No run of the paper's MDT here: {METHOD_TITLES[method]} stands in for it. ")
     return ["## What the simulation shows against the paper's claims", "",
-            intro + _VERDICT_RULES, "", _findings_table(df_a, df_b, method), ""]
+            intro + _VERDICT_RULES, "", _findings_table(df_a, df_b, results, method), ""]
 
 
 def _section_extension(df_a: pd.DataFrame | None, df_b: pd.DataFrame | None, out: Path,
-                       figures: _Figures) -> list[str]:
+                       figures: _Figures, results: _Results) -> list[str]:
     """What mdteleop's extension MDT-DT changes against the paper's MDT, same statistics."""
     ext, paper = "mdt-dt", "mdt"
     le, lp = METHOD_LABELS[ext], METHOD_LABELS[paper]
@@ -515,8 +557,7 @@ def _section_extension(df_a: pd.DataFrame | None, df_b: pd.DataFrame | None, out
              "sessions, with the same simulated subjects, and is analysed with the same "
              f"statistics; the sections above use only MMT and the paper's {lp}.", ""]
     if df_a is not None:
-        comparison = pd.concat([method_comparison_a(df_a, method=paper),
-                                method_comparison_a(df_a, method=ext)])
+        comparison = pd.concat([results.comparison_a(paper), results.comparison_a(ext)])
         comparison = comparison[~((comparison["variant"] == "MMT")
                                   & comparison.duplicated(["delay_s", "variant"]))]
         comparison = comparison.sort_values("delay_s", kind="mergesort")
@@ -549,17 +590,18 @@ def _section_extension(df_a: pd.DataFrame | None, df_b: pd.DataFrame | None, out
     if df_b is not None:
         lines += _table3_lines(df_b, METHOD_ORDER,
                                f"### Experiment B: Table 3 with {le} (paper's values in parentheses)")
-        lines += _statistics_lines(experiment_b_statistics(df_b, methods=("mmt", ext)), ("mmt", ext),
+        lines += _statistics_lines(results.statistics_b(ext), ("mmt", ext),
                                    f"### Experiment B statistics: MMT vs {le} (the paper's comparison)")
         lines += _statistics_lines(experiment_b_statistics(df_b, methods=(paper, ext)), (paper, ext),
                                    f"### Experiment B statistics: {lp} vs {le} (what the extension changes)")
         ext_b = pair_rows(df_b, ext)
-        lines += [_figure(figures.draw(figure_experiment_b, ext_b, figure_stem(FIGURE_B, ext), method=ext),
+        lines += [_figure(figures.draw(figure_experiment_b, ext_b, figure_stem(FIGURE_B, ext),
+                                       statistics=results.statistics_b(ext), method=ext),
                           out, f"Experiment B, counterpart of Table 3 ({le})"), ""]
-        lines += _proxy_lines(ext_b, ext, f"### Experiment B: preference PROXY, MMT vs {le}")
+        lines += _proxy_lines(results, ext, f"### Experiment B: preference PROXY, MMT vs {le}")
     lines += [f"### The paper's claims with {le} in place of {lp}", "",
               f"The same claims and verdict rules as above, with the extension's trials in place of "
-              f"the paper's {lp}.", "", _findings_table(df_a, df_b, ext), ""]
+              f"the paper's {lp}.", "", _findings_table(df_a, df_b, results, ext), ""]
     return lines
 
 
@@ -632,15 +674,16 @@ def write_report(
     main = "mdt" if "mdt" in present or not present else present[0]
     with _frozen_heap():
         figures = _Figures(out / FIGURES_DIR)
+        results = _Results(df_a, df_b)
         try:
             if df_a is not None:
-                lines += _section_a(df_a, out, figures, main)
+                lines += _section_a(df_a, out, figures, results, main)
             if df_b is not None:
-                lines += _section_b(df_b, out, figures, main)
+                lines += _section_b(df_b, out, figures, results, main)
             if with_findings:
-                lines += _section_findings(df_a, df_b, main)
+                lines += _section_findings(df_a, df_b, results, main)
             if main == "mdt" and "mdt-dt" in present:
-                lines += _section_extension(df_a, df_b, out, figures)
+                lines += _section_extension(df_a, df_b, out, figures, results)
             figures.wait()
         finally:  # an error here: the figures still drawing are finished, the queued dropped
             figures.close()

@@ -160,15 +160,17 @@ def figure_experiment_a(df_a: pd.DataFrame, out_dir, stem: str = FIGURE_A,
     velocities = sorted(summary["velocity_m_per_s"].unique())
     limits = sorted(summary["limit_m"].unique())
     spacing = min(np.diff(limits)) if len(limits) > 1 else 0.01
+    # one line per (delay, velocity, metric), its points by limit: split once (a boolean
+    # mask over the summary per line cost a tenth of the figure's construction)
+    lines = {key: part.sort_values("limit_m", kind="mergesort") for key, part in
+             summary.groupby(["delay_s", "velocity_m_per_s", "metric"], sort=False)}
     fig = Figure(figsize=(12, 3.0 * len(delays) + 0.8))
     axes = fig.subplots(len(delays), len(_A_PANELS), squeeze=False, sharex=True)
     for row, delay in enumerate(delays):
         for col, (metric, (title, ylabel, scale)) in enumerate(_A_PANELS.items()):
             ax = axes[row][col]
             for i, velocity in enumerate(velocities):
-                part = summary[(summary["delay_s"] == delay)
-                               & (summary["velocity_m_per_s"] == velocity)
-                               & (summary["metric"] == metric)].sort_values("limit_m")
+                part = lines.get((delay, velocity, metric), summary.iloc[:0])
                 dodge = (i - (len(velocities) - 1) / 2) * 0.08 * spacing
                 ax.errorbar((part["limit_m"] + dodge) * 1e2, part["mean"] * scale,
                             yerr=part["sd"].fillna(0.0) * scale, marker="o", ms=4, capsize=3,

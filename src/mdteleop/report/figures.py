@@ -253,13 +253,20 @@ def figure_experiment_b(
     delays = sorted(table["delay_s"].unique())
     x = np.arange(len(delays))
     width = 0.38
+    # each method's rows and the p-values picked out once for all panels, with numpy on
+    # the columns (a pandas mask per panel, method and delay cost a tenth of the figure)
+    per_method = {m: table[table["method"] == m].set_index("delay_s").reindex(delays)
+                  for m in methods}
+    stat_metric = statistics["metric"].to_numpy()
+    stat_delay = statistics["delay_s"].to_numpy(dtype=float)
+    stat_p = statistics["p_value"].to_numpy(dtype=float)
     fig = Figure(figsize=(11, 7.5))
     axes = fig.subplots(2, 2, squeeze=False).ravel()
     for ax, (column, sd_column, metric, title, ylabel) in zip(axes, _B_PANELS):
         tops = np.zeros(len(delays))
         for j, shown in enumerate(methods):
             label, color = _METHOD_STYLE[shown]
-            rows = table[table["method"] == shown].set_index("delay_s").reindex(delays)
+            rows = per_method[shown]
             heights = np.nan_to_num(rows[column].to_numpy(dtype=float))
             errors = (np.nan_to_num(rows[sd_column].to_numpy(dtype=float)) if sd_column
                       else np.zeros(len(delays)))
@@ -268,9 +275,8 @@ def figure_experiment_b(
             tops = np.maximum(tops, heights + errors)
         span = max(tops.max(), 1e-9)
         for i, delay in enumerate(delays):
-            hit = statistics[(statistics["metric"] == metric)
-                             & np.isclose(statistics["delay_s"], delay)]
-            p = float(hit["p_value"].iloc[0]) if len(hit) else math.nan
+            hit = np.flatnonzero((stat_metric == metric) & np.isclose(stat_delay, delay))
+            p = float(stat_p[hit[0]]) if len(hit) else math.nan
             ax.text(x[i], tops[i] + 0.04 * span, format_p(p), ha="center", va="bottom",
                     fontsize="small")
         ax.set_ylim(0, 1.2 * span)

@@ -172,9 +172,12 @@ def figure_experiment_a(df_a: pd.DataFrame, out_dir, stem: str = FIGURE_A,
             for i, velocity in enumerate(velocities):
                 part = lines.get((delay, velocity, metric), summary.iloc[:0])
                 dodge = (i - (len(velocities) - 1) / 2) * 0.08 * spacing
-                ax.errorbar((part["limit_m"] + dodge) * 1e2, part["mean"] * scale,
-                            yerr=part["sd"].fillna(0.0) * scale, marker="o", ms=4, capsize=3,
-                            label=f"{velocity * 1e2:g} cm/s")
+                # numpy arrays, not Series: matplotlib's unit handling of a Series is a
+                # third of an errorbar call
+                ax.errorbar(((part["limit_m"] + dodge) * 1e2).to_numpy(),
+                            (part["mean"] * scale).to_numpy(),
+                            yerr=(part["sd"].fillna(0.0) * scale).to_numpy(), marker="o", ms=4,
+                            capsize=3, label=f"{velocity * 1e2:g} cm/s")
             ax.axhline(0.0, color="0.6", lw=0.8, zorder=0)
             ax.set_ylabel(ylabel)
             ax.set_title(f"{title}, {_delay_label(delay)}", y=_TITLE_Y)

@@ -160,19 +160,24 @@ def figure_experiment_a(df_a: pd.DataFrame, out_dir, stem: str = FIGURE_A,
     velocities = sorted(summary["velocity_m_per_s"].unique())
     limits = sorted(summary["limit_m"].unique())
     spacing = min(np.diff(limits)) if len(limits) > 1 else 0.01
+    # one line per (delay, velocity, metric), its points by limit: split once (a boolean
+    # mask over the summary per line cost a tenth of the figure's construction)
+    lines = {key: part.sort_values("limit_m", kind="mergesort") for key, part in
+             summary.groupby(["delay_s", "velocity_m_per_s", "metric"], sort=False)}
     fig = Figure(figsize=(12, 3.0 * len(delays) + 0.8))
     axes = fig.subplots(len(delays), len(_A_PANELS), squeeze=False, sharex=True)
     for row, delay in enumerate(delays):
         for col, (metric, (title, ylabel, scale)) in enumerate(_A_PANELS.items()):
             ax = axes[row][col]
             for i, velocity in enumerate(velocities):
-                part = summary[(summary["delay_s"] == delay)
-                               & (summary["velocity_m_per_s"] == velocity)
-                               & (summary["metric"] == metric)].sort_values("limit_m")
+                part = lines.get((delay, velocity, metric), summary.iloc[:0])
                 dodge = (i - (len(velocities) - 1) / 2) * 0.08 * spacing
-                ax.errorbar((part["limit_m"] + dodge) * 1e2, part["mean"] * scale,
-                            yerr=part["sd"].fillna(0.0) * scale, marker="o", ms=4, capsize=3,
-                            label=f"{velocity * 1e2:g} cm/s")
+                # numpy arrays, not Series: matplotlib's unit handling of a Series is a
+                # third of an errorbar call
+                ax.errorbar(((part["limit_m"] + dodge) * 1e2).to_numpy(),
+                            (part["mean"] * scale).to_numpy(),
+                            yerr=(part["sd"].fillna(0.0) * scale).to_numpy(), marker="o", ms=4,
+                            capsize=3, label=f"{velocity * 1e2:g} cm/s")
             ax.axhline(0.0, color="0.6", lw=0.8, zorder=0)
             ax.set_ylabel(ylabel)
             ax.set_title(f"{title}, {_delay_label(delay)}", y=_TITLE_Y)
@@ -251,13 +256,20 @@ def figure_experiment_b(
     delays = sorted(table["delay_s"].unique())
     x = np.arange(len(delays))
     width = 0.38
+    # each method's rows and the p-values picked out once for all panels, with numpy on
+    # the columns (a pandas mask per panel, method and delay cost a tenth of the figure)
+    per_method = {m: table[table["method"] == m].set_index("delay_s").reindex(delays)
+                  for m in methods}
+    stat_metric = statistics["metric"].to_numpy()
+    stat_delay = statistics["delay_s"].to_numpy(dtype=float)
+    stat_p = statistics["p_value"].to_numpy(dtype=float)
     fig = Figure(figsize=(11, 7.5))
     axes = fig.subplots(2, 2, squeeze=False).ravel()
     for ax, (column, sd_column, metric, title, ylabel) in zip(axes, _B_PANELS):
         tops = np.zeros(len(delays))
         for j, shown in enumerate(methods):
             label, color = _METHOD_STYLE[shown]
-            rows = table[table["method"] == shown].set_index("delay_s").reindex(delays)
+            rows = per_method[shown]
             heights = np.nan_to_num(rows[column].to_numpy(dtype=float))
             errors = (np.nan_to_num(rows[sd_column].to_numpy(dtype=float)) if sd_column
                       else np.zeros(len(delays)))
@@ -266,9 +278,8 @@ def figure_experiment_b(
             tops = np.maximum(tops, heights + errors)
         span = max(tops.max(), 1e-9)
         for i, delay in enumerate(delays):
-            hit = statistics[(statistics["metric"] == metric)
-                             & np.isclose(statistics["delay_s"], delay)]
-            p = float(hit["p_value"].iloc[0]) if len(hit) else math.nan
+            hit = np.flatnonzero((stat_metric == metric) & np.isclose(stat_delay, delay))
+            p = float(stat_p[hit[0]]) if len(hit) else math.nan
             ax.text(x[i], tops[i] + 0.04 * span, format_p(p), ha="center", va="bottom",
                     fontsize="small")
         ax.set_ylim(0, 1.2 * span)

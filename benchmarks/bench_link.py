@@ -8,11 +8,11 @@ the p50/p99 of ``service()`` and of ``send_rows()`` and of their sum per tick, t
 share of a tick (issue 10's budget: 12 us median per process). Heartbeats run as in a real
 session (every ``heartbeat_interval_s``), so a few ticks receive two datagrams.
 
-``--rate`` paces the ticks (default 4000 Hz: sleep, then busy-wait the last 60 us, as the
+``--rate`` paces the ticks (default 4000 Hz: sleep, then busy-wait the last ``--spin-us`` (60 us), as the
 runtimes' loop does; the caches cool between ticks as in the real loop; 0: a tight loop).
 The cyclic garbage collector is off during the measurement, as in the runtimes' loops.
 
-    python benchmarks/bench_link.py [--ticks 20000] [--rate 4000] [--repeat 3]
+    python benchmarks/bench_link.py [--ticks 20000] [--rate 4000] [--spin-us 60] [--repeat 3]
 """
 
 from __future__ import annotations
@@ -31,7 +31,7 @@ from mdteleop.net.udp import UdpEndpoint
 KEY = bytes(range(32))
 MAX_TICKS = 10_000_000  # bound of --ticks (four int64 timing arrays of this length: 320 MB)
 MAX_RATE_HZ = 100_000.0  # bound of --rate
-SPIN_S = 60e-6  # [s] busy-wait before each paced tick (the loop's sleep overshoot on this class of machine)
+MAX_SPIN_US = 1e6  # bound of --spin-us (a whole second: a tick of at least 1 Hz)
 
 
 def connect(rate_hz: float) -> tuple[Link, Link]:
@@ -53,7 +53,7 @@ def connect(rate_hz: float) -> tuple[Link, Link]:
     return op, top
 
 
-def run(ticks: int, rate_hz: float) -> dict[str, np.ndarray]:
+def run(ticks: int, rate_hz: float, spin_s: float = 60e-6) -> dict[str, np.ndarray]:
     """Per-call times [ns] of ``ticks`` ticks: op_send, top_service, top_send, op_service."""
     op, top = connect(rate_hz if rate_hz > 0 else 4000.0)
     cmd = Command(1, 0.5, (0.01, 0.02, 0.1), (0.0, 0.0, -0.2), (0.0, 0.0, 1.0)).to_row()[None, :]
@@ -85,10 +85,10 @@ def run(ticks: int, rate_hz: float) -> dict[str, np.ndarray]:
             got_op += len(ib.rows)
             op_send[i], top_svc[i], top_send[i], op_svc[i] = t1 - t0, t2 - t1, t4 - t3, t5 - t4
             if period_s:
-                # sleep, then busy-wait the last SPIN_S as the runtimes' loop does (rt.loop):
+                # sleep, then busy-wait the last spin_s as the runtimes' loop does (rt.loop):
                 # a CPU woken from idle right at the tick would charge its wake-up to the link
                 next_s += period_s
-                wait = next_s - clock() - SPIN_S
+                wait = next_s - clock() - spin_s
                 if wait > 0:
                     time.sleep(wait)
                 while clock() < next_s:
@@ -107,17 +107,21 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--ticks", type=int, default=20000, help=f"ticks per run (1..{MAX_TICKS})")
     ap.add_argument("--rate", type=float, default=4000.0, help=f"tick rate [Hz] (0: tight loop; at most {MAX_RATE_HZ:g})")
+    ap.add_argument("--spin-us", type=float, default=60.0,
+                    help=f"busy-wait before each paced tick [us] (the loop's sleep overshoot; 0..{MAX_SPIN_US:g})")
     ap.add_argument("--repeat", type=int, default=3, help="runs; the one with the lowest per-tick median is printed (1..20)")
     a = ap.parse_args(argv)
     if not 1 <= a.ticks <= MAX_TICKS:
         ap.error(f"--ticks {a.ticks} not in 1..{MAX_TICKS}")
     if not (0.0 <= a.rate <= MAX_RATE_HZ):
         ap.error(f"--rate {a.rate} not in 0..{MAX_RATE_HZ:g}")
+    if not 0.0 <= a.spin_us <= MAX_SPIN_US:
+        ap.error(f"--spin-us {a.spin_us} not in 0..{MAX_SPIN_US:g}")
     if not 1 <= a.repeat <= 20:
         ap.error(f"--repeat {a.repeat} not in 1..20")
     best = None
     for _ in range(a.repeat):
-        t = run(a.ticks, a.rate)
+        t = run(a.ticks, a.rate, a.spin_us * 1e-6)
         score = np.median(t["op_send"] + t["op_service"]) + np.median(t["top_send"] + t["top_service"])
         if best is None or score < best[0]:
             best = (score, t)

@@ -6,7 +6,7 @@ import time
 import numpy as np
 import pytest
 
-from mdteleop.core.messages import Command, Telemetry
+from mdteleop.core.messages import MSG_LEN, Command, Telemetry
 from mdteleop.net import protocol as P
 from mdteleop.net.link import Link, LinkConfig, LinkState, compatibility
 from mdteleop.net.udp import UdpEndpoint
@@ -459,3 +459,42 @@ def test_a_probe_gets_the_answer_and_the_responder_establishes_nothing(endpoints
     assert top.peer_session == peer and top.established  # the established session was not replaced
     assert "peer_restarted" not in pump.kinds(top)
     assert probe.send_rows(cmd(0)) == 0
+
+
+def test_the_inbox_is_reused_but_what_was_taken_from_it_stays(endpoints):
+    op, top, pump = connect(endpoints)
+    assert wait_until(lambda: op.established and top.established, 2.0, pump.step)
+    op.send_rows(cmd(1))
+    got = []
+    def take() -> None:
+        rows = top.service().rows
+        if len(rows):
+            got.append(rows)
+
+    assert wait_until(lambda: len(got) == 1, 2.0, take)
+    first = got[0]
+    assert first.flags.writeable and first[0, 1] == 1.0
+    op.send_rows(cmd(2))
+    assert wait_until(lambda: len(got) == 2, 2.0, take)
+    assert first[0, 1] == 1.0 and got[1][0, 1] == 2.0  # the later call replaced the field, not the array's values
+    ib = top.service()
+    assert top.service() is ib  # one Inbox per link
+    empty = ib.rows
+    assert empty.shape == (0, MSG_LEN) and not empty.flags.writeable and ib.frames == () and ib.arms == ()
+
+
+def test_timers_fire_on_time_after_the_deadline_was_computed(endpoints):
+    """The heartbeat and peer-timeout timers run from one precomputed deadline: heartbeats go
+    out every interval while the peer is heard, and a peer that falls silent is declared lost
+    after peer_timeout_s (the deadline computed before its last datagram only came early)."""
+    op, top, pump = connect(endpoints)
+    assert wait_until(lambda: op.established and top.established, 2.0, pump.step)
+    hb = op.endpoint.counters.sent
+    pump.run(10 * FAST["heartbeat_interval_s"])
+    assert op.endpoint.counters.sent - hb >= 4  # heartbeats every 10 ms (nothing else is sent)
+    heard = []
+    t0 = time.monotonic()
+    assert wait_until(lambda: "peer_lost" in heard, 2.0, lambda: heard.extend(e.kind for e in op.service().events))
+    waited = time.monotonic() - t0
+    assert FAST["peer_timeout_s"] - 2 * FAST["heartbeat_interval_s"] <= waited < 1.0  # the TOP fell silent at t0
+    assert op.state is LinkState.PEER_LOST

@@ -431,3 +431,31 @@ def test_load_key_refuses_bad_content(tmp_path, content, match):
 def test_load_key_missing_file(tmp_path):
     with pytest.raises(P.KeyFileError, match="cannot read"):
         P.load_key(tmp_path / "nope")
+
+
+def test_seal_rows_view_is_byte_for_byte_what_seal_rows_returns():
+    """The reused-buffer path of the usual tick seals exactly the datagrams of the general one,
+    for every row count it takes, and leaves nothing of an earlier, longer datagram behind."""
+    rows = sample_rows()
+    a = P.Sealer(KEY, "op", session_id=0x1234ABCD, counter_start=77)
+    b = P.Sealer(KEY, "op", session_id=0x1234ABCD, counter_start=77)
+    opener = P.Opener(KEY, "top")
+    for n in (5, 1, 3, 2, 4, 1):  # longer, then shorter payloads through the one buffer
+        want = a.seal_rows(rows[:n], flags=P.FLAG_REPEAT if n == 3 else 0)
+        got = b.seal_rows_view(rows[:n], flags=P.FLAG_REPEAT if n == 3 else 0)
+        assert len(want) == 1 and isinstance(got, memoryview) and bytes(got) == want[0]
+        assert np.array_equal(opener.open(bytes(got)).body.rows, rows[:n])
+    assert b.counter == a.counter
+    many = np.tile(rows[:1], (P.MAX_ROWS + 1, 1))
+    assert b.seal_rows_view(many) is None and b.seal_rows_view(rows[:0]) is None  # more than one datagram, or none
+    with pytest.raises(ValueError, match="non-finite"):
+        b.seal_rows_view(np.r_[rows[:1], np.full((1, MSG_LEN), np.nan)])
+
+
+def test_decoded_rows_are_new_writable_float64_arrays():
+    s, o = pair()
+    d = s.seal_rows(sample_rows()[:2])[0]
+    a, b = o.open(d).body.rows, P.decode_rows(P.encode_rows(sample_rows()[:2]))
+    assert a.shape == (2, MSG_LEN) and a.dtype == np.float64 and a.flags.writeable
+    a[0, 1] = -1.0  # a caller may change what it received; a second decode is not affected
+    assert b[0, 1] == sample_rows()[0, 1] and not np.shares_memory(a, b)

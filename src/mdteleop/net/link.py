@@ -134,6 +134,10 @@ def compatibility(local: LinkConfig, peer: Handshake | HandshakeAck, local_name:
 
 
 _NO_EVENTS: tuple = ()  # what most ticks' Inbox.events is (read-only, shared)
+_NO_FRAMES: tuple = ()  # ... and Inbox.frames
+_NO_ARMS: tuple = ()  # ... and Inbox.arms
+_NO_ROWS = np.zeros((0, MSG_LEN))  # ... and Inbox.rows
+_NO_ROWS.flags.writeable = False
 
 
 class LinkState(enum.Enum):
@@ -143,6 +147,11 @@ class LinkState(enum.Enum):
     REJECTED = "rejected"  # the configuration was refused (see reject_reason)
     ACCEPTED = "accepted"  # a probe's proposal was accepted (``confirm=False``): no session was established
     CLOSED = "closed"
+
+
+# the states the per-tick code compares with, bound once (reading an Enum member from its
+# class costs ~0.1 us in CPython 3.11, several times per tick)
+_CONNECTING, _ESTABLISHED, _PEER_LOST, _CLOSED = LinkState.CONNECTING, LinkState.ESTABLISHED, LinkState.PEER_LOST, LinkState.CLOSED
 
 
 @dataclass(frozen=True)
@@ -157,12 +166,19 @@ class LinkEvent:
 
 @dataclass(slots=True)
 class Inbox:
-    """What one :meth:`Link.service` call received from the peer."""
+    """What one :meth:`Link.service` call received from the peer.
+
+    A link returns the same Inbox object from every call, its fields replaced (not changed
+    in place) by each: the values taken from it (``rows``, ``frames``, ...) stay what they
+    were, the object itself holds only the newest call's. ``rows`` is a new array whenever
+    rows arrived (the caller may change it); ``frames``, ``arms`` and ``events`` are new
+    lists when there is something, else shared empty tuples, like ``rows`` then a shared
+    read-only (0, MSG_LEN) array."""
 
     rows: np.ndarray  # (n, MSG_LEN) message rows in arrival order
-    frames: list[tuple[int, bytes]]  # completed video frames (frame id, payload)
-    arms: list[Arm]
-    events: list[LinkEvent]
+    frames: list[tuple[int, bytes]] | tuple  # completed video frames (frame id, payload)
+    arms: list[Arm] | tuple
+    events: list[LinkEvent] | tuple
     rtt_s: float | None = None  # newest heartbeat round-trip sample [s]
 
 
@@ -286,13 +302,15 @@ class Link:
         self._hs_dest: Address | None = endpoint.peer  # where our HANDSHAKE goes; its ACK must come from there
         self._next_hs = float("-inf")
         self._next_hb = float("-inf")
+        self._wake_s = float("-inf")  # when _timers must run next (see there)
         self._events: list[LinkEvent] = []
+        self._inbox = Inbox(_NO_ROWS, _NO_FRAMES, _NO_ARMS, _NO_EVENTS)
 
     # ---- state
 
     @property
     def established(self) -> bool:
-        return self.state is LinkState.ESTABLISHED
+        return self.state is _ESTABLISHED
 
     @property
     def peer_session(self) -> int | None:
@@ -316,10 +334,12 @@ class Link:
 
     def _event(self, kind: str, text: str, now: float) -> None:
         self._events.append(LinkEvent(kind, text, now))
+        self._wake_s = float("-inf")  # every state change comes with an event: the timers look again
 
     def _new_attempt(self) -> None:
         self._nonce = secrets.token_bytes(NONCE_BYTES)
         self._next_hs = float("-inf")
+        self._wake_s = float("-inf")
 
     def _names(self) -> tuple[str, str]:
         """(this station's name, the peer's) for messages: 'op' / 'top'."""
@@ -329,46 +349,90 @@ class Link:
     # ---- service
 
     def service(self, now_s: float | None = None) -> Inbox:
-        """Receive everything pending, run the handshake, heartbeat and path timers; never blocks."""
+        """Receive everything pending, run the handshake, heartbeat and path timers; never blocks.
+
+        Returns the link's one :class:`Inbox`, its fields replaced by this call's (see there)."""
         now = self.clock() if now_s is None else now_s
-        rows: list[np.ndarray] = []
-        frames: list[tuple[int, bytes]] = []
-        arms: list[Arm] = []
+        rows = _NO_ROWS
+        more: list[np.ndarray] | None = None  # rows of further DATA datagrams in this call
+        frames: list[tuple[int, bytes]] | tuple = _NO_FRAMES
+        arms: list[Arm] | tuple = _NO_ARMS
         rtt = None
-        if self.state is not LinkState.CLOSED:
+        if self.state is not _CLOSED:
             handle = self._handle
+            accept = self.endpoint.accept
+            p = self._peer
             for r in self.endpoint.poll(commit=False):
-                got = handle(r, now)
-                if got is None:
-                    continue
-                if type(got) is Data:
-                    rows.append(got.rows)
-                elif isinstance(got, tuple):
-                    frames.append(got)
-                elif isinstance(got, Arm):
-                    arms.append(got)
-                elif isinstance(got, float):
-                    rtt = got
+                pkt = r.packet
+                if pkt.kind == DATA and p is not None and pkt.session_id == p.session and r.addr == p.addr:
+                    # the control stream (a datagram or more a tick): the checks the general path
+                    # (_handle) makes for DATA on the validated path, without those for other kinds
+                    if not accept(r):
+                        continue
+                    p.last_heard_s = now
+                    if self.state is _PEER_LOST:
+                        self._heard(p, now)
+                    p.confirmed = True
+                    got = pkt.body.rows
+                else:
+                    got = handle(r, now)
+                    p = self._peer  # a handshake, BYE or path change may have replaced it
+                    if got is None:
+                        continue
+                    if type(got) is Data:
+                        got = got.rows
+                    elif isinstance(got, tuple):
+                        if frames is _NO_FRAMES:
+                            frames = []
+                        frames.append(got)
+                        continue
+                    elif isinstance(got, Arm):
+                        if arms is _NO_ARMS:
+                            arms = []
+                        arms.append(got)
+                        continue
+                    else:  # a round-trip sample
+                        rtt = got
+                        continue
+                if rows is _NO_ROWS:
+                    rows = got
+                elif more is None:
+                    more = [rows, got]
+                else:
+                    more.append(got)
             if self.reassembler.pending:
                 self.reassembler.expire(now)
-            if self._peer is not None and self._peer.probes:
+            if p is not None and p.probes:
                 self._probe(now)  # after the whole batch: the validated path may be in it too
-            self._timers(now)
+            if now >= self._wake_s:
+                self._timers(now)
         events = self._events
         if events:
             self._events = []
         else:
             events = _NO_EVENTS
-        out_rows = rows[0] if len(rows) == 1 else np.concatenate(rows) if rows else np.zeros((0, MSG_LEN))
-        return Inbox(out_rows, frames, arms, events, rtt)
+        ib = self._inbox
+        ib.rows = rows if more is None else np.concatenate(more)
+        ib.frames = frames
+        ib.arms = arms
+        ib.events = events
+        ib.rtt_s = rtt
+        return ib
 
     def _timers(self, now: float) -> None:
+        """The peer timeout, the handshake and heartbeat timers; then the time of the earliest
+        one that can fire next (:attr:`_wake_s`, so that :meth:`service` calls this only then).
+
+        Every event and every new handshake attempt sets :attr:`_wake_s` back (a state change,
+        a new peer); a datagram of the peer only postpones its timeout, so the deadline may come
+        early (this then finds nothing due and computes the next), never late."""
         p = self._peer
-        if self.state is LinkState.ESTABLISHED and p is not None and now - p.last_heard_s > self.peer_timeout_s:
-            self.state = LinkState.PEER_LOST
+        state = self.state
+        if state is _ESTABLISHED and p is not None and now - p.last_heard_s > self.peer_timeout_s:
+            self.state = state = LinkState.PEER_LOST
             self._event("peer_lost", f"no datagram from peer session {p.session:08x} for {now - p.last_heard_s:.3f} s", now)
             self._new_attempt()
-        if self.state in (LinkState.CONNECTING, LinkState.PEER_LOST) and now >= self._next_hs:
+        if (state is _CONNECTING or state is _PEER_LOST) and now >= self._next_hs:
             # only the connecting side (its endpoint had a peer address from the start, the OP)
             # initiates; a listener that lost its peer waits instead of calling the last address
             dest = self.endpoint.peer if self._peer is None else self._peer.addr
@@ -377,12 +441,18 @@ class Link:
                 self.endpoint.send(self.config.hello(self._nonce), dest)
                 self.counters.handshakes_sent += 1
             self._next_hs = now + self.handshake_interval_s
-        if self.state is LinkState.ESTABLISHED and p is not None and now >= self._next_hb:
+        if state is _ESTABLISHED and p is not None and now >= self._next_hb:
             if not p.confirmed:
                 self.endpoint.send(Confirm(p.confirm_echo), p.addr)
             hold = now - p.hb_recv_s if p.hb_t_s >= 0 else 0.0
             self.endpoint.send(Heartbeat(now, p.hb_t_s, hold), p.addr)
             self._next_hb = now + self.heartbeat_interval_s
+        if state is _ESTABLISHED and p is not None:
+            self._wake_s = min(self._next_hb, p.last_heard_s + self.peer_timeout_s)
+        elif state is _CONNECTING or state is _PEER_LOST:
+            self._wake_s = self._next_hs
+        else:  # rejected, accepted (a probe's end), closed: no timer runs
+            self._wake_s = float("inf")
 
     def _handle(self, r: Received, now: float):
         pkt, addr = r.packet, r.addr
@@ -390,14 +460,6 @@ class Link:
         s = pkt.session_id
         kind = pkt.kind
         p = self._peer
-        if kind == DATA and p is not None and s == p.session and addr == p.addr:
-            # the control stream (several datagrams a tick): the same checks as the general
-            # path below takes for DATA on the validated path, without the ones for other kinds
-            if not self.endpoint.accept(r):
-                return None
-            self._heard(p, now)
-            p.confirmed = True
-            return body
         if isinstance(body, HandshakeAck):
             return self._on_ack(r, body, now)
         if isinstance(body, Handshake):
@@ -475,7 +537,7 @@ class Link:
 
     def _heard(self, p: _Peer, now: float) -> None:
         p.last_heard_s = now
-        if self.state is LinkState.PEER_LOST:
+        if self.state is _PEER_LOST:
             self.state = LinkState.ESTABLISHED
             self._event("peer_back", f"peer session {p.session:08x} heard again", now)
 
@@ -688,7 +750,7 @@ class Link:
     # ---- sending
 
     def _dest(self) -> Address | None:
-        if self._peer is None or self.state is not LinkState.ESTABLISHED:
+        if self._peer is None or self.state is not _ESTABLISHED:
             self.counters.not_connected += 1
             return None
         return self._peer.addr

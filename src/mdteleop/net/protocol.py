@@ -59,6 +59,7 @@ MAGIC = b"MD"
 HEADER = struct.Struct("<2sBBBBHIQ")  # magic, version, kind, flags, role, reserved, session, counter
 HEADER_LEN = HEADER.size  # 20
 _HEADER_UNPACK_FROM = HEADER.unpack_from
+_HEADER_PACK_INTO = HEADER.pack_into
 NONCE_OFFSET = 8  # header[8:20] (session id || counter) is the 12-byte AEAD nonce
 TAG_LEN = 16
 OVERHEAD = HEADER_LEN + TAG_LEN  # 36
@@ -732,7 +733,18 @@ class Data:
         return cls(decode_rows(payload))
 
 
+_F64 = [struct.Struct(f"<{n}d") for n in range(MSG_LEN + 1)]  # n little-endian float64
+_ROW_DTYPE = np.dtype(("<f8", (MSG_LEN,)))  # one message row: np.frombuffer of n rows gives shape (n, MSG_LEN)
+_ROW_BYTES = 8 * MSG_LEN
+_FIELDS_PACK = struct.Struct(f"<{MSG_LEN - 1}d").pack  # a row's fields 1..MSG_LEN-1
+_ROW_HEAD_PACK_INTO = ROW_HEAD.pack_into
+_isfinite = math.isfinite
+_FLOAT64 = np.dtype(np.float64)
+
+
 def _as_rows(rows: np.ndarray) -> np.ndarray:
+    if type(rows) is np.ndarray and rows.ndim == 2 and rows.dtype is _FLOAT64 and rows.shape[1] == MSG_LEN:
+        return rows  # what the stations send every tick: nothing to convert
     a = np.asarray(rows, dtype=np.float64)
     if a.ndim == 1:
         a = a[None, :]
@@ -741,15 +753,10 @@ def _as_rows(rows: np.ndarray) -> np.ndarray:
     return a
 
 
-_F64 = [struct.Struct(f"<{n}d") for n in range(MSG_LEN)]  # n little-endian float64
-_FIELDS_PACK = struct.Struct(f"<{MSG_LEN - 1}d").pack  # a row's fields 1..MSG_LEN-1
-_ROW_HEAD_PACK = ROW_HEAD.pack
-_COUNT = [bytes((n,)) for n in range(MAX_ROWS + 1)]  # the DATA payload's row-count byte
-_isfinite = math.isfinite
-
-
-def _encode_row(vals: list[float], i: int) -> bytes:
-    """Wire form of one row given as its MSG_LEN Python floats (``row.tolist()``)."""
+def _encode_row_into(buf: bytearray, off: int, vals: list[float], i: int) -> int:
+    """Write the wire form of one row, given as its MSG_LEN Python floats (``row.tolist()``), to
+    ``buf[off:]``; returns where it ends. ``buf`` must hold :data:`MAX_ROW_BYTES` from ``off``
+    (the row is written whole and the next one overwrites the fields it leaves out)."""
     if not _isfinite(sum(vals)) and not all(map(_isfinite, vals)):  # see decode_rows
         j = next(j for j, v in enumerate(vals) if not math.isfinite(v))
         raise ValueError(f"row {i} field {j} is {vals[j]}: non-finite values are not sent")
@@ -765,7 +772,32 @@ def _encode_row(vals: list[float], i: int) -> bytes:
     # instead of a Python loop over (typically six) fields.
     packed = _FIELDS_PACK(*vals[1:])
     n = max(F_T_SEND, (len(packed.rstrip(b"\0")) + 7) >> 3)  # fields 1..n; seq and t_send always
-    return _ROW_HEAD_PACK(int(t), n) + packed[: 8 * n]
+    _ROW_HEAD_PACK_INTO(buf, off, int(t), n)
+    buf[off + 2 : off + MAX_ROW_BYTES] = packed  # same length: no resize; fields past n are overwritten or cut
+    return off + 2 + 8 * n
+
+
+def _encode_rows_into(buf: bytearray, rows: np.ndarray) -> int:
+    """DATA payload of 1..:data:`MAX_ROWS` rows written to ``buf[0:]`` (which must hold
+    ``1 + len(rows) * MAX_ROW_BYTES`` bytes); returns its length. The one DATA encoder
+    (:func:`encode_rows`, and the sealer's reused buffer)."""
+    a = _as_rows(rows)
+    n = a.shape[0]
+    if not 1 <= n <= MAX_ROWS:
+        raise ValueError(f"{n} rows per datagram not in 1..{MAX_ROWS}")
+    buf[0] = n
+    off = 1
+    for i, v in enumerate(a.tolist()):
+        off = _encode_row_into(buf, off, v, i)
+    if off > MAX_PAYLOAD:
+        raise ValueError(f"DATA payload of {off} bytes exceeds {MAX_PAYLOAD}; split the rows")
+    return off
+
+
+def _encode_row(vals: list[float], i: int) -> bytes:
+    """Wire form of one row (:func:`_encode_row_into`) as bytes."""
+    buf = bytearray(MAX_ROW_BYTES)
+    return bytes(buf[: _encode_row_into(buf, 0, vals, i)])
 
 
 def encode_rows(rows: np.ndarray) -> bytes:
@@ -776,44 +808,42 @@ def encode_rows(rows: np.ndarray) -> bytes:
     :func:`split_rows`).
     """
     a = _as_rows(rows)
-    if not 1 <= a.shape[0] <= MAX_ROWS:
-        raise ValueError(f"{a.shape[0]} rows per datagram not in 1..{MAX_ROWS}")
-    out = _COUNT[a.shape[0]] + b"".join(_encode_row(v, i) for i, v in enumerate(a.tolist()))
-    if len(out) > MAX_PAYLOAD:
-        raise ValueError(f"DATA payload of {len(out)} bytes exceeds {MAX_PAYLOAD}; split the rows")
-    return out
+    buf = bytearray(1 + max(1, a.shape[0]) * MAX_ROW_BYTES)
+    return bytes(buf[: _encode_rows_into(buf, a)])
 
 
 def split_rows(rows: np.ndarray) -> list[bytes]:
     """DATA payloads for any number of rows, greedily packed in order, each within the size limits."""
     a = _as_rows(rows)
+    if len(a) <= MAX_ROWS and len(a) * MAX_ROW_BYTES < MAX_PAYLOAD:  # the usual tick: one datagram, no packing needed
+        return [encode_rows(a)] if len(a) else []
     encoded = [_encode_row(v, i) for i, v in enumerate(a.tolist())]
-    n = len(encoded)
-    if n <= MAX_ROWS and n * MAX_ROW_BYTES < MAX_PAYLOAD:  # the usual tick: one datagram, no packing needed
-        return [_COUNT[n] + b"".join(encoded)] if n else []
     out: list[bytes] = []
     cur: list[bytes] = []
     size = 1
     for e in encoded:
         if cur and (len(cur) == MAX_ROWS or size + len(e) > MAX_PAYLOAD):
-            out.append(_COUNT[len(cur)] + b"".join(cur))
+            out.append(bytes((len(cur),)) + b"".join(cur))
             cur, size = [], 1
         cur.append(e)
         size += len(e)
     if cur:
-        out.append(_COUNT[len(cur)] + b"".join(cur))
+        out.append(bytes((len(cur),)) + b"".join(cur))
     return out
 
 
 def decode_rows(payload: bytes) -> np.ndarray:
-    """Message rows of a DATA payload, shape (n, MSG_LEN) float64; :class:`DecodeError` if malformed."""
+    """Message rows of a DATA payload, shape (n, MSG_LEN) float64 (a new, writable array); :class:`DecodeError` if malformed."""
     size = len(payload)
     if size < 1:
         raise _malformed("DATA: empty payload")
     n_rows = payload[0]
     if not 1 <= n_rows <= MAX_ROWS:
         raise _malformed(f"DATA: row count {n_rows} not in 1..{MAX_ROWS}")
-    rows = np.zeros((n_rows, MSG_LEN))  # fields the encoder dropped are +0.0
+    # The rows are packed into a zeroed bytearray (fields the encoder dropped are +0.0, the
+    # all-zero bit pattern) and viewed as float64: one C call per row instead of numpy item
+    # assignments, which cost more than the decoding itself.
+    out = bytearray(n_rows * _ROW_BYTES)
     off = 1
     for i in range(n_rows):
         if off + 2 > size:
@@ -837,12 +867,11 @@ def decode_rows(payload: bytes) -> np.ndarray:
         seq = vals[0]
         if seq < 0 or seq >= 2**53 or seq != math.floor(seq):
             raise _malformed(f"DATA: row {i} sequence number {seq} is not an integer in 0..2^53")
-        rows[i, F_TYPE] = t
-        rows[i, 1 : 1 + n] = vals
+        _F64[n + 1].pack_into(out, i * _ROW_BYTES, t, *vals)  # the values as unpacked: bit-exact
         off = end
     if off != size:
         raise _malformed(f"DATA: {size - off} trailing bytes")
-    return rows
+    return np.frombuffer(out, dtype=_ROW_DTYPE)
 
 
 BODY_CLASSES: dict[int, type] = {
@@ -918,20 +947,46 @@ class Sealer:
         self.counter = time.time_ns() if counter_start is None else int(counter_start)
         if not 0 <= self.counter < 2**64:
             raise ValueError(f"counter_start {self.counter} is not a u64")
+        # Every datagram is sealed into this one buffer (header, then ciphertext and tag written
+        # by the AEAD in place): no per-datagram concatenation. The AEAD reads the nonce and the
+        # associated data through fixed views of the header; the views of the payload, the
+        # ciphertext and the whole datagram for each payload length are made once.
+        self._dg = bytearray(MAX_DATAGRAM)
+        self._pt = bytearray(1 + MAX_ROWS * MAX_ROW_BYTES)  # a DATA payload being encoded (room for MAX_ROWS whole rows)
+        dg = memoryview(self._dg)
+        self._dg_view = dg
+        self._nonce_view = dg[NONCE_OFFSET:HEADER_LEN]
+        self._aad_view = dg[:HEADER_LEN]
+        self._views: dict[int, tuple[memoryview, memoryview, memoryview]] = {}  # payload length -> (payload, ciphertext, datagram)
+        self._encrypt_into = self._aead.encrypt_into
 
-    def seal(self, kind: int, payload: bytes, flags: int = 0) -> bytes:
-        """One sealed datagram; ``ValueError`` when the kind, flags or size are out of range."""
+    def _views_of(self, n: int) -> tuple[memoryview, memoryview, memoryview]:
+        v = self._views.get(n)
+        if v is None:  # at most MAX_PAYLOAD + 1 entries
+            v = self._views[n] = (memoryview(self._pt)[:n], self._dg_view[HEADER_LEN : HEADER_LEN + n + TAG_LEN],
+                                  self._dg_view[: HEADER_LEN + n + TAG_LEN])
+        return v
+
+    def _seal_into(self, kind: int, payload, flags: int, n: int, views: tuple[memoryview, memoryview, memoryview]) -> memoryview:
+        """Seal ``payload`` (``n`` bytes) into the reused buffer; the datagram's view (valid until the next seal)."""
         if kind not in KIND_NAMES:
             raise ValueError(f"unknown message kind {kind}")
         if flags & ~FLAGS_KNOWN:
             raise ValueError(f"unknown flag bits 0x{flags & ~FLAGS_KNOWN:02x}")
-        if len(payload) > MAX_PAYLOAD:
-            raise ValueError(f"payload of {len(payload)} bytes exceeds {MAX_PAYLOAD}")
-        if self.counter >= 2**64 - 1:
+        if n > MAX_PAYLOAD:
+            raise ValueError(f"payload of {n} bytes exceeds {MAX_PAYLOAD}")
+        c = self.counter
+        if c >= 2**64 - 1:
             raise RuntimeError("nonce counter exhausted; make a new Sealer")
-        header = HEADER.pack(MAGIC, PROTOCOL_VERSION, kind, flags, self.role, 0, self.session_id, self.counter)
-        self.counter += 1
-        return header + self._aead.encrypt(header[NONCE_OFFSET:], bytes(payload), header)
+        _HEADER_PACK_INTO(self._dg, 0, MAGIC, PROTOCOL_VERSION, kind, flags, self.role, 0, self.session_id, c)
+        self.counter = c + 1
+        self._encrypt_into(self._nonce_view, payload, self._aad_view, views[1])
+        return views[2]
+
+    def seal(self, kind: int, payload: bytes, flags: int = 0) -> bytes:
+        """One sealed datagram; ``ValueError`` when the kind, flags or size are out of range."""
+        n = len(payload)
+        return bytes(self._seal_into(kind, payload, flags, n, self._views_of(min(n, MAX_PAYLOAD))))
 
     def seal_body(self, body: Body, flags: int = 0) -> bytes:
         """Encode and seal a body object (:class:`Data`, :class:`Heartbeat`, ...)."""
@@ -941,6 +996,19 @@ class Sealer:
     def seal_rows(self, rows: np.ndarray, flags: int = 0) -> list[bytes]:
         """DATA datagrams carrying all ``rows`` (as many datagrams as the size limits need)."""
         return [self.seal(DATA, p, flags) for p in split_rows(rows)]
+
+    def seal_rows_view(self, rows: np.ndarray, flags: int = 0) -> memoryview | None:
+        """The one DATA datagram carrying ``rows`` (1..:data:`MAX_ROWS` of them, within
+        :data:`MAX_PAYLOAD`), encoded and sealed in this sealer's reused buffer: a view that is
+        valid until the next datagram is sealed (send it, or copy it, before). None when the
+        rows need more than one datagram or none (then :meth:`seal_rows`); ``ValueError`` as
+        :func:`encode_rows` for a bad row. Byte for byte what :meth:`seal_rows` returns."""
+        n_rows = len(rows)
+        if not 1 <= n_rows <= MAX_ROWS or n_rows * MAX_ROW_BYTES >= MAX_PAYLOAD:
+            return None
+        n = _encode_rows_into(self._pt, rows)
+        views = self._views_of(n)
+        return self._seal_into(DATA, views[0], flags, n, views)
 
     def seal_frame(self, frame_id: int, frame: bytes) -> list[bytes]:
         """VIDEO datagrams carrying one frame payload in chunks."""

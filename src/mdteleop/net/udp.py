@@ -174,8 +174,8 @@ class UdpEndpoint:
 
     # ---- sending
 
-    def send_datagram(self, datagram: bytes, addr: Address | None = None) -> bool:
-        """Send one already sealed datagram; False (and counted) when the socket refused it."""
+    def send_datagram(self, datagram: bytes | memoryview, addr: Address | None = None) -> bool:
+        """Send one already sealed datagram (bytes, or a view of a sealer's buffer); False (and counted) when the socket refused it."""
         dest = addr if addr is not None else self.peer
         if dest is None:
             raise ValueError("no destination: give addr or set a peer")
@@ -199,10 +199,10 @@ class UdpEndpoint:
 
     def send_rows(self, rows: np.ndarray, addr: Address | None = None, flags: int = 0) -> int:
         """Send message rows (shape (n, MSG_LEN) or (MSG_LEN,)) in as few DATA datagrams as the limits allow; returns datagrams sent."""
-        dgrams = self.sealer.seal_rows(rows, flags)
-        if len(dgrams) == 1:  # the usual tick: no generator
-            return int(self.send_datagram(dgrams[0], addr))
-        return sum(self.send_datagram(d, addr) for d in dgrams)
+        one = self.sealer.seal_rows_view(rows, flags)
+        if one is not None:  # the usual tick: one datagram, sealed in the sealer's buffer and sent from there
+            return int(self.send_datagram(one, addr))
+        return sum(self.send_datagram(d, addr) for d in self.sealer.seal_rows(rows, flags))
 
     def send_frame(self, frame_id: int, frame: bytes, addr: Address | None = None) -> int:
         """Send one video frame payload as VIDEO chunks; returns datagrams sent."""

@@ -1099,12 +1099,15 @@ class Opener:
     def commit(self, pkt: Packet) -> str | None:
         """Record a verified packet's counter in its session's window; None when it was new, else
         the reason it is now a replay (another copy was committed since it was verified)."""
-        sess = self._sessions.get(pkt.session_id)
-        if sess is not None:
-            why = sess.window.check(pkt.counter)
-            if why is not None:
-                return f"session {pkt.session_id:08x}: {why}"
-        self._commit(pkt.session_id, pkt.counter)
+        session, counter = pkt.session_id, pkt.counter
+        sess = self._sessions.get(session)
+        if sess is None:
+            self._commit(session, counter)
+            return None
+        why = sess.window.check(counter)
+        if why is not None:
+            return f"session {session:08x}: {why}"
+        self._commit(session, counter, sess)
         return None
 
     def seen(self, pkt: Packet) -> str | None:
@@ -1168,9 +1171,11 @@ class Opener:
             raise _malformed(f"sender role {ROLE_NAMES.get(role, role)} is not the expected peer {ROLE_NAMES[self.peer_role]}")
         raise _malformed(f"reserved header field is {reserved}, expected 0")
 
-    def _commit(self, session: int, counter: int) -> None:
+    def _commit(self, session: int, counter: int, sess: _Session | None = None) -> None:
+        """Record ``counter`` in the window of ``session`` (``sess``: its entry, already looked up)."""
         self._use += 1
-        sess = self._sessions.get(session)
+        if sess is None:
+            sess = self._sessions.get(session)
         if sess is None:
             unpinned = [k for k, s in self._sessions.items() if not s.pinned]
             if len(unpinned) >= self._max_sessions:

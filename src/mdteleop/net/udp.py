@@ -10,6 +10,7 @@ so a forged or replayed datagram cannot disturb a real-time loop.
 from __future__ import annotations
 
 import errno
+import select
 import selectors
 import socket
 import time
@@ -148,6 +149,10 @@ class UdpEndpoint:
         self.last_errors: list[str] = []
         self._buf = bytearray(65536)
         self._view = memoryview(self._buf)  # the opener reads a datagram through a slice of it (no copy)
+        # poll(2) with a zero timeout asks whether another datagram is pending: a failing
+        # recvfrom and the BlockingIOError it raises cost about twice as much, once every tick
+        self._pending = select.poll()
+        self._pending.register(self.sock, select.POLLIN)
         self._closed = False
 
     @property
@@ -219,7 +224,10 @@ class UdpEndpoint:
         buf, view = self._buf, self._view
         recv = self.sock.recvfrom_into
         open_ = self.opener.open
-        for _ in range(max_datagrams):
+        pending = self._pending.poll
+        more, left = True, max_datagrams
+        while more and left > 0:
+            left -= 1
             try:
                 n, addr = recv(buf)
             except (BlockingIOError, InterruptedError):
@@ -228,6 +236,7 @@ class UdpEndpoint:
                 # ICMP errors for earlier sends (port unreachable) surface here on some systems
                 self.counters.recv_errors += 1
                 continue
+            more = bool(pending(0))  # False: this was the last one, the next recvfrom would fail (the usual tick)
             t = time.perf_counter_ns()
             if addr[1] == 0:  # no reply can go to port 0: never a peer, whatever it carries
                 self._reject(DecodeError("bad_source", f"datagram from {addr[0]} port 0"))

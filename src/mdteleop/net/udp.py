@@ -10,6 +10,7 @@ so a forged or replayed datagram cannot disturb a real-time loop.
 from __future__ import annotations
 
 import errno
+import select
 import selectors
 import socket
 import time
@@ -148,6 +149,10 @@ class UdpEndpoint:
         self.last_errors: list[str] = []
         self._buf = bytearray(65536)
         self._view = memoryview(self._buf)  # the opener reads a datagram through a slice of it (no copy)
+        # poll(2) with a zero timeout asks whether another datagram is pending: a failing
+        # recvfrom and the BlockingIOError it raises cost about twice as much, once every tick
+        self._pending = select.poll()
+        self._pending.register(self.sock, select.POLLIN)
         self._closed = False
 
     @property
@@ -174,8 +179,8 @@ class UdpEndpoint:
 
     # ---- sending
 
-    def send_datagram(self, datagram: bytes, addr: Address | None = None) -> bool:
-        """Send one already sealed datagram; False (and counted) when the socket refused it."""
+    def send_datagram(self, datagram: bytes | memoryview, addr: Address | None = None) -> bool:
+        """Send one already sealed datagram (bytes, or a view of a sealer's buffer); False (and counted) when the socket refused it."""
         dest = addr if addr is not None else self.peer
         if dest is None:
             raise ValueError("no destination: give addr or set a peer")
@@ -199,10 +204,10 @@ class UdpEndpoint:
 
     def send_rows(self, rows: np.ndarray, addr: Address | None = None, flags: int = 0) -> int:
         """Send message rows (shape (n, MSG_LEN) or (MSG_LEN,)) in as few DATA datagrams as the limits allow; returns datagrams sent."""
-        dgrams = self.sealer.seal_rows(rows, flags)
-        if len(dgrams) == 1:  # the usual tick: no generator
-            return int(self.send_datagram(dgrams[0], addr))
-        return sum(self.send_datagram(d, addr) for d in dgrams)
+        one = self.sealer.seal_rows_view(rows, flags)
+        if one is not None:  # the usual tick: one datagram, sealed in the sealer's buffer and sent from there
+            return int(self.send_datagram(one, addr))
+        return sum(self.send_datagram(d, addr) for d in self.sealer.seal_rows(rows, flags))
 
     def send_frame(self, frame_id: int, frame: bytes, addr: Address | None = None) -> int:
         """Send one video frame payload as VIDEO chunks; returns datagrams sent."""
@@ -219,7 +224,10 @@ class UdpEndpoint:
         buf, view = self._buf, self._view
         recv = self.sock.recvfrom_into
         open_ = self.opener.open
-        for _ in range(max_datagrams):
+        pending = self._pending.poll
+        more, left = True, max_datagrams
+        while more and left > 0:
+            left -= 1
             try:
                 n, addr = recv(buf)
             except (BlockingIOError, InterruptedError):
@@ -228,6 +236,7 @@ class UdpEndpoint:
                 # ICMP errors for earlier sends (port unreachable) surface here on some systems
                 self.counters.recv_errors += 1
                 continue
+            more = bool(pending(0))  # False: this was the last one, the next recvfrom would fail (the usual tick)
             t = time.perf_counter_ns()
             if addr[1] == 0:  # no reply can go to port 0: never a peer, whatever it carries
                 self._reject(DecodeError("bad_source", f"datagram from {addr[0]} port 0"))

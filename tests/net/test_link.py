@@ -3,6 +3,7 @@ from __future__ import annotations
 import socket
 import time
 
+import numba
 import numpy as np
 import pytest
 
@@ -480,7 +481,9 @@ def test_the_inbox_is_reused_but_what_was_taken_from_it_stays(endpoints):
     ib = top.service()
     assert top.service() is ib  # one Inbox per link
     empty = ib.rows
-    assert empty.shape == (0, MSG_LEN) and not empty.flags.writeable and ib.frames == () and ib.arms == ()
+    assert empty.shape == (0, MSG_LEN) and ib.frames == () and ib.arms == ()
+    # the same numba type as decoded rows: a compiled tick taking rows never compiles again for it
+    assert numba.typeof(empty) == numba.typeof(first)
 
 
 def test_timers_fire_on_time_after_the_deadline_was_computed(endpoints):

@@ -136,8 +136,10 @@ def compatibility(local: LinkConfig, peer: Handshake | HandshakeAck, local_name:
 _NO_EVENTS: tuple = ()  # what most ticks' Inbox.events is (read-only, shared)
 _NO_FRAMES: tuple = ()  # ... and Inbox.frames
 _NO_ARMS: tuple = ()  # ... and Inbox.arms
-_NO_ROWS = np.zeros((0, MSG_LEN))  # ... and Inbox.rows
-_NO_ROWS.flags.writeable = False
+# ... and Inbox.rows. Writable like the decoded rows (being empty, nothing can be written to it):
+# the runtimes pass rows to compiled ticks, and a read-only array is another numba type, which
+# would compile a second version of the tick inside the loop (seconds) at the first empty tick.
+_NO_ROWS = np.zeros((0, MSG_LEN))
 
 
 class LinkState(enum.Enum):
@@ -173,7 +175,8 @@ class Inbox:
     were, the object itself holds only the newest call's. ``rows`` is a new array whenever
     rows arrived (the caller may change it); ``frames``, ``arms`` and ``events`` are new
     lists when there is something, else shared empty tuples, like ``rows`` then a shared
-    read-only (0, MSG_LEN) array."""
+    (0, MSG_LEN) array (of the same array type as decoded rows, so compiled code taking rows
+    never compiles again for it)."""
 
     rows: np.ndarray  # (n, MSG_LEN) message rows in arrival order
     frames: list[tuple[int, bytes]] | tuple  # completed video frames (frame id, payload)

@@ -12,7 +12,7 @@ from mdteleop.config import Scenario
 from mdteleop.core import messages as M
 from mdteleop.core.messages import Command, PlaneUpdate, StiffnessUpdate, Telemetry, VideoFrame
 from mdteleop.rt import optick as T
-from mdteleop.rt.common import finite_limited
+from mdteleop.rt.common import limit_force
 from mdteleop.rt.trial import LinkTally, ModelTracker, OpRecorder
 from mdteleop.sim import runner as R
 from mdteleop.sim.sides import OperatorSide
@@ -61,7 +61,7 @@ def test_compiled_tick_equals_the_python_pieces_tick_for_tick():
         model_a.add_rows(kept)
         x, v = side_a.reading()
         f, out_a = station_a.step(t, x, v, kept)
-        f = finite_limited(f, side_a.w_p[0]["dev_f_max_n"])
+        f = limit_force(float(f[0]), float(f[1]), float(f[2]), side_a.w_p[0]["dev_f_max_n"])
         if k >= k_start:
             s = station_a.state
             side_a.step(t - k_start * dt, f, s["video_contact"] != 0, (s["video_x"], s["video_y"], s["video_z"]))

@@ -12,6 +12,8 @@ import warnings
 from collections import Counter
 from typing import Any, Callable, TextIO
 
+from numba import njit
+
 from mdteleop.net.mcaplog import McapLogger
 from mdteleop.rt.loop import LoopStats, RtLoop
 from mdteleop.signals import SignalExit
@@ -43,9 +45,11 @@ TRIAL_SCHEMA = {
 }
 
 
-def finite_limited(force_n, f_max_n: float) -> Vec3:
-    """``force_n`` [N] with a non-finite component replaced by the zero vector and the norm limited to ``f_max_n``."""
-    fx, fy, fz = float(force_n[0]), float(force_n[1]), float(force_n[2])
+@njit(cache=True, error_model="numpy", inline="always")
+def limit_force(fx: float, fy: float, fz: float, f_max_n: float) -> Vec3:
+    """The force (fx, fy, fz) [N] with a non-finite component replaced by the zero vector and the
+    norm limited to ``f_max_n`` [N]: what an actuator or a device may be given. Compiled, so the OP's
+    and the TOP's compiled ticks inline it; callable from Python too (the one implementation)."""
     if not (math.isfinite(fx) and math.isfinite(fy) and math.isfinite(fz)):
         return 0.0, 0.0, 0.0
     n = math.sqrt(fx * fx + fy * fy + fz * fz)

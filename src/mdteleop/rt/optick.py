@@ -28,6 +28,7 @@ from numba import njit, types
 from numba.experimental import structref
 
 from mdteleop.core import messages as M
+from mdteleop.rt.common import limit_force
 from mdteleop.sim import operator as O
 from mdteleop.stations import op as OPS
 from mdteleop.stations import top as TOPS
@@ -108,19 +109,6 @@ def record_row(words, inputs, n, state_words, idx, t_s, xmx, xmy, xmz, vmx, vmy,
     r[7], r[8], r[9] = fx, fy, fz
     r[10], r[11], r[12] = xhx, xhy, xhz
     r[13] = phase
-
-
-@njit(cache=True, error_model="numpy", inline="always")
-def limit_force(fx, fy, fz, f_max_n):
-    """The force [N] with a non-finite component replaced by the zero vector and the norm
-    limited to ``f_max_n`` [N] (the device maximum)."""
-    if not (math.isfinite(fx) and math.isfinite(fy) and math.isfinite(fz)):
-        return 0.0, 0.0, 0.0
-    n = math.sqrt(fx * fx + fy * fy + fz * fz)
-    if n > f_max_n:
-        s = f_max_n / n
-        return fx * s, fy * s, fz * s
-    return fx, fy, fz
 
 
 # ---- the handle

@@ -31,6 +31,7 @@ from numba import njit, types
 from numba.experimental import structref
 
 from mdteleop.core import messages as M
+from mdteleop.rt.common import limit_force
 from mdteleop.sim import world as W
 from mdteleop.stations import top as TOPS
 
@@ -176,13 +177,8 @@ def _station_part(h, rows: np.ndarray, take: bool, arm_ok: bool, check_fault: bo
     else:
         fx, fy, fz = s.fx, s.fy, s.fz
     # checked again here, whatever the station computed: the actuator only ever sees a finite
-    # force within f_max_n (rt.common.finite_limited, the OP's check)
-    if not (math.isfinite(fx) and math.isfinite(fy) and math.isfinite(fz)):
-        fx, fy, fz = 0.0, 0.0, 0.0
-    fm = math.sqrt(fx * fx + fy * fy + fz * fz)
-    if fm > q.f_max_n:
-        sc = q.f_max_n / fm
-        fx, fy, fz = fx * sc, fy * sc, fz * sc
+    # force within f_max_n (the OP's check of the device force too)
+    fx, fy, fz = limit_force(fx, fy, fz, q.f_max_n)
     io[IO_FX], io[IO_FY], io[IO_FZ] = fx, fy, fz
     io[IO_PREV_STATUS] = prev
 

@@ -2,9 +2,11 @@
 
 Numba invalidates a cached function only when *its own* file changes, not when a
 function it calls (and compiled in) changes in another file. Pointing the cache at a
-directory named after a hash of all of the package's sources makes every edit, upgrade or
-checkout of compiled code (``core``, ``stations``, ``sim``) start from a clean cache, while unchanged code loads compiled loops in
-milliseconds. A user-set ``NUMBA_CACHE_DIR`` is respected.
+directory named after a hash of the sources of compiled code (``core``, ``stations``,
+``sim`` and the modules in ``COMPILED_MODULES``) makes every edit, upgrade or checkout of
+compiled code start from a clean cache, while unchanged code loads compiled loops in
+milliseconds. ``tests/test_jitcache.py`` finds every module with compiled functions and
+requires it in the key. A user-set ``NUMBA_CACHE_DIR`` is respected.
 """
 
 from __future__ import annotations
@@ -17,6 +19,10 @@ from pathlib import Path
 
 KEEP = 4  # cache directories of other source versions kept (newest first)
 COMPILED = ("core", "stations", "sim")  # the subpackages whose functions numba compiles
+# ... and the modules elsewhere that hold compiled functions (the MuJoCo remote side; the real-time
+# runtime's compiled ticks, which inline station and simulator kernels, and rt.common.limit_force):
+# keyed by file, so that editing the rest of rt/ does not recompile everything
+COMPILED_MODULES = ("rt/common.py", "rt/optick.py", "rt/toptick.py", "mujoco/control.py", "mujoco/world.py")
 
 
 def configure() -> None:
@@ -24,7 +30,8 @@ def configure() -> None:
         return
     root = Path(__file__).resolve().parent
     h = hashlib.sha256()
-    files = [root / "_jitcache.py"] + [p for sub in COMPILED for p in sorted((root / sub).rglob("*.py"))]
+    files = ([root / "_jitcache.py"] + [p for sub in COMPILED for p in sorted((root / sub).rglob("*.py"))]
+             + [root / m for m in COMPILED_MODULES])
     for p in files:
         h.update(str(p.relative_to(root)).encode())
         h.update(p.read_bytes())

@@ -59,23 +59,24 @@ def limit_force(fx: float, fy: float, fz: float, f_max_n: float) -> Vec3:
     return fx, fy, fz
 
 
-def finite_rows(rows):
-    """(rows whose every value is finite, number dropped): the wire protocol refuses to send NaN/Inf."""
-    import numpy as np
-
-    if len(rows) == 0:
-        return rows, 0
-    if all(map(math.isfinite, rows.ravel().tolist())):  # the usual case, without numpy on a 1-3 row array
-        return rows, 0
-    ok = np.isfinite(rows).all(axis=1)
-    if ok.all():
-        return rows, 0
-    return rows[ok], int((~ok).sum())
-
-
-def finite_vec(v) -> bool:
-    """All three components finite."""
-    return math.isfinite(v[0]) and math.isfinite(v[1]) and math.isfinite(v[2])
+@njit(cache=True, error_model="numpy", inline="always")
+def keep_finite_rows(rows, n: int) -> int:
+    """Move the first ``n`` rows of ``rows`` (n, MSG_LEN) that hold only finite values to its
+    front, in their order, and return how many they are: the wire protocol refuses NaN/Inf, so
+    such a row is never sent. Compiled; the OP's and the TOP's ticks inline it."""
+    kept = 0
+    for i in range(n):
+        ok = True
+        for j in range(rows.shape[1]):
+            if not math.isfinite(rows[i, j]):
+                ok = False
+                break
+        if ok:
+            if kept != i:
+                for j in range(rows.shape[1]):
+                    rows[kept, j] = rows[i, j]
+            kept += 1
+    return kept
 
 
 class Reporter:

@@ -28,7 +28,7 @@ from numba import njit, types
 from numba.experimental import structref
 
 from mdteleop.core import messages as M
-from mdteleop.rt.common import limit_force
+from mdteleop.rt.common import keep_finite_rows, limit_force
 from mdteleop.sim import operator as O
 from mdteleop.stations import op as OPS
 from mdteleop.stations import top as TOPS
@@ -231,18 +231,7 @@ def op_tick(h, rows, t_s, t0_s, flags):
     fx, fy, fz = limit_force(s.fx, s.fy, s.fz, h.f_max)
     out[OUT_FX], out[OUT_FY], out[OUT_FZ] = fx, fy, fz
     # a command with NaN is never sent: the TOP's watchdog holds the robot
-    n_ok = 0
-    for i in range(n_out):
-        ok = True
-        for j in range(M.MSG_LEN):
-            if not math.isfinite(outbox[i, j]):
-                ok = False
-                break
-        if ok:
-            if n_ok != i:
-                for j in range(M.MSG_LEN):
-                    outbox[n_ok, j] = outbox[i, j]
-            n_ok += 1
+    n_ok = keep_finite_rows(outbox, n_out)
     if n_ok != n_out:
         ctr[CTR_BAD_ROWS] += n_out - n_ok
         res |= RES_BAD_ROWS

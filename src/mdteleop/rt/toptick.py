@@ -31,7 +31,7 @@ from numba import njit, types
 from numba.experimental import structref
 
 from mdteleop.core import messages as M
-from mdteleop.rt.common import limit_force
+from mdteleop.rt.common import keep_finite_rows, limit_force
 from mdteleop.sim import world as W
 from mdteleop.stations import top as TOPS
 
@@ -184,24 +184,12 @@ def _station_part(h, rows: np.ndarray, take: bool, arm_ok: bool, check_fault: bo
 
     # the wire protocol refuses NaN/Inf: such rows are dropped (order kept), never sent
     out = h.outbox
-    kept = 0
+    kept = keep_finite_rows(out, n_out)
     model = False
-    for i in range(n_out):
-        r = out[i]
-        ok = True
-        for j in range(M.MSG_LEN):
-            if not math.isfinite(r[j]):
-                ok = False
-                break
-        if not ok:
-            continue
-        if kept != i:
-            for j in range(M.MSG_LEN):
-                out[kept, j] = r[j]
-        typ = out[kept, M.F_TYPE]
+    for i in range(kept):
+        typ = out[i, M.F_TYPE]
         if typ == M.MSG_STIFFNESS or typ == M.MSG_PLANE:
             model = True
-        kept += 1
     io[IO_NON_FINITE] = n_out - kept
 
     flags = 0

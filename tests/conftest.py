@@ -37,6 +37,15 @@ WALLCLOCK_FILES = {"test_integration.py", "test_relay.py", "test_udp.py", "test_
                    "test_browser.py", "test_browser_camera.py"}
 
 
+# Tests that must run with nothing else running (marked ``serial``): every wall-clock test, and the
+# tests that time real threads, processes or a browser without being retried (a per-row cost, a
+# loopback round trip, frames at a rate, a study paced by its participant; single tests elsewhere carry
+# ``@pytest.mark.serial`` themselves). CI runs the rest on all cores (pytest-xdist) and these
+# afterwards, one at a time (README, ``.ci/run``).
+SERIAL_DIRS = {"console", "study"}
+SERIAL_FILES = {"test_link.py", "test_logwriter.py", "test_foxglove.py", "test_camera.py"}
+
+
 def pytest_collection_modifyitems(config, items):
     for item in items:
         parts = item.path.parts
@@ -45,6 +54,61 @@ def pytest_collection_modifyitems(config, items):
             item.add_marker(pytest.mark.flaky(reruns=1, reruns_delay=1))
             if "compiled_stations" not in item.fixturenames:
                 item.fixturenames.append("compiled_stations")
+        if (item.get_closest_marker("wallclock") or SERIAL_DIRS.intersection(parts[-3:-1])
+                or item.path.name in SERIAL_FILES):
+            item.add_marker(pytest.mark.serial)
+
+
+def _warm_simulator() -> None:
+    """The simulator's compiled loop (``sim.runner._loop``, the largest kernel), for the one type
+    signature every trial uses: a short trial compiles it as a long one does."""
+    from mdteleop.config import Scenario
+    from mdteleop.sim.runner import run_trial
+
+    run_trial(Scenario(max_duration_s=0.05))
+
+
+def _warm_stations() -> None:
+    from mdteleop.config import Scenario
+    from mdteleop.rt.common import warm_up_stations
+
+    warm_up_stations(Scenario(), op=True, top=True)
+
+
+def _warm_mujoco() -> None:
+    """The MuJoCo remote side's kernels (``mujoco.world``, ``mujoco.control``), when the extra is installed."""
+    try:
+        import mujoco  # noqa: F401
+    except ImportError:  # without the extra its tests skip (tests/mjworld/conftest.py)
+        return
+    from mdteleop.config import Scenario
+    from mdteleop.mujoco.trial import run_mujoco_trial
+
+    run_mujoco_trial(Scenario(max_duration_s=0.05))
+
+
+# The kernels are compiled into numba's disk cache by whichever process needs them first. Under
+# pytest-xdist every worker would compile each of them cold, at the same time, on a fresh machine:
+# instead each worker compiles one group under a lock shared by the workers (worker i starts with
+# group i), then waits for the others' groups and loads them from the cache. A compile error fails
+# every test of the worker, loudly (the fixture is autouse). One process (no xdist) compiles each
+# kernel when a test first needs it, as before.
+WARM_GROUPS = (("simulator", _warm_simulator), ("stations", _warm_stations), ("mujoco", _warm_mujoco))
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _compiled_kernels(tmp_path_factory):
+    worker = os.environ.get("PYTEST_XDIST_WORKER")
+    if not worker:  # one process: each kernel compiles (or loads) when a test first needs it
+        return
+    import fcntl
+
+    shared = tmp_path_factory.getbasetemp().parent  # the same directory for all workers of this run
+    i = int(worker.removeprefix("gw") or 0)
+    for name, warm in WARM_GROUPS[i % len(WARM_GROUPS):] + WARM_GROUPS[:i % len(WARM_GROUPS)]:
+        with open(shared / f"numba-warm-{name}.lock", "w") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)  # held while this group compiles; then a cache load
+            warm()
 
 
 @pytest.fixture(scope="session")

@@ -93,6 +93,7 @@ class _CountingPool(ThreadPoolExecutor):
             self.outstanding -= 1
 
 
+@pytest.mark.serial  # times the submission of the first batches
 def test_at_most_max_pending_batches_are_in_flight(tmp_path):
     started = time.monotonic()
     with _CountingPool(2, start_after=5) as pool:

@@ -42,8 +42,9 @@ WALLCLOCK_FILES = {"test_integration.py", "test_relay.py", "test_udp.py", "test_
 # loopback round trip, frames at a rate, a study paced by its participant; single tests elsewhere carry
 # ``@pytest.mark.serial`` themselves). CI runs the rest on all cores (pytest-xdist) and these
 # afterwards, one at a time (README, ``.ci/run``).
-SERIAL_DIRS = {"console", "study"}
-SERIAL_FILES = {"test_link.py", "test_logwriter.py", "test_foxglove.py", "test_camera.py"}
+SERIAL_FILES = {"console/test_cameras.py", "console/test_feed.py", "console/test_server.py", "study/test_browser_study.py",
+                "study/test_connect.py", "net/test_link.py", "net/test_logwriter.py", "ros2/test_foxglove.py",
+                "mjworld/test_camera.py"}
 
 
 def pytest_collection_modifyitems(config, items):
@@ -54,8 +55,7 @@ def pytest_collection_modifyitems(config, items):
             item.add_marker(pytest.mark.flaky(reruns=1, reruns_delay=1))
             if "compiled_stations" not in item.fixturenames:
                 item.fixturenames.append("compiled_stations")
-        if (item.get_closest_marker("wallclock") or SERIAL_DIRS.intersection(parts[-3:-1])
-                or item.path.name in SERIAL_FILES):
+        if item.get_closest_marker("wallclock") or "/".join(parts[-2:]) in SERIAL_FILES:
             item.add_marker(pytest.mark.serial)
 
 

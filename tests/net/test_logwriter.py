@@ -103,3 +103,66 @@ def test_a_row_of_unknown_type_is_refused_in_one_line(tmp_path, bad):
         row[0] = bad
         with pytest.raises(ValueError, match="unknown message type"):
             log.write_row(row)
+
+
+
+def _fill_block(block, rows, k0, rec_ch, topic_ch):
+    """What a compiled tick does (``rt.common.log_entry`` / ``log_row``): rows ``k0``.. on their
+    default topic, every third on another topic, every fourth index a record."""
+    from mdteleop.rt.common import log_entry, log_row
+
+    for i in range(k0, k0 + len(rows)):
+        r = rows[i - k0]
+        log_row(block.buf, block.ibuf, block.fill, 0, 1_000 + i, r)
+        if i % 3 == 0:
+            log_row(block.buf, block.ibuf, block.fill, topic_ch, 1_000 + i, r)
+        if i % 4 == 0:
+            j = log_entry(block.buf, block.ibuf, block.fill, rec_ch, 1_000 + i, 3)
+            block.buf[j:j + 3] = (i * 1e-3, math.nan if i == 8 else 0.1 * i, -i)
+
+
+def test_a_log_block_writes_the_same_file_content_as_one_call_per_message(tmp_path):
+    rows = _rows(3000)
+    fields = ("t_s", "x_m", "f_n")
+    with M.McapLogger(tmp_path / "ref.mcap", station="op") as log:  # one call per message
+        rec = M.RecordChannel(log, "/op/trace", fields, title="mdteleop.T")
+        for i, r in enumerate(rows):
+            log.write_row(r, 1_000 + i)
+            if i % 3 == 0:
+                log.write_row(r, 1_000 + i, "/top/command_in")
+            if i % 4 == 0:
+                rec.write((i * 1e-3, math.nan if i == 8 else 0.1 * i, -i), 1_000 + i)
+    for cls, name in ((M.McapLogger, "a.mcap"), (M.ProcessLogger, "b.mcap")):
+        with cls(tmp_path / name, station="op") as log:
+            block = M.LogBlock(4096)
+            rec = M.RecordChannel(log, "/op/trace", fields, title="mdteleop.T")
+            rec_ch, topic_ch = block.record(rec), block.row_topic("/top/command_in")
+            assert (rec_ch, topic_ch) == (block.record(rec), block.row_topic("/top/command_in"))  # one id each
+            for k in range(0, 3000, 60):  # per hand-off 60 + 20 rows and 15 records: 3,385 of 4,096 slots
+                _fill_block(block, rows[k:k + 60], k, rec_ch, topic_ch)
+                M.write_block(log, block)
+                assert block.entries == 0
+            assert log.dropped == 0 and log.messages == 3000 + 1000 + 750
+    ref, a, b = (M.read_mcap(tmp_path / n) for n in ("ref.mcap", "a.mcap", "b.mcap"))
+    assert set(ref) == {"/op/command", "/top/command_in", "/op/trace"}
+    for topic in ref:  # the same JSON at the same log times, in the same order
+        assert ref[topic] == a[topic] == b[topic], topic
+    assert [m.sequence for m in M.iter_mcap(tmp_path / "b.mcap", ["/top/command_in"])] == list(range(1, 1001))
+
+
+def test_a_full_log_block_drops_and_counts_and_a_closed_log_writes_what_an_adopted_block_holds(tmp_path):
+    from mdteleop.rt.common import log_row
+
+    rows = _rows(100)
+    log = M.ProcessLogger(tmp_path / "f.mcap", station="top")
+    block = M.LogBlock(M.LOG_BLOCK_MIN_SLOTS)  # 256 slots: 13 rows of 3 + 16 slots
+    log.adopt_block(block)
+    for r in rows:
+        log_row(block.buf, block.ibuf, block.fill, 0, 5, r)
+    assert block.entries == 13 and block.fill[M.FILL_DROPPED] == 87  # the tick went on, nothing waited
+    log.close()  # the block was never handed over: close() writes it
+    assert log.status()["dropped"] == 87 and log.messages == 13
+    back = M.read_rows(tmp_path / "f.mcap", "/op/command")
+    np.testing.assert_array_equal(back, np.array(rows[:13]))
+    with pytest.raises(ValueError, match="log block of 100 slots not in 256"):
+        M.LogBlock(100)

@@ -68,7 +68,7 @@ def test_compiled_tick_equals_the_python_pieces_tick_for_tick():
             rec_a.add(t - k_start * dt, x, v, f, station_a.st, side_a.o_st[0])
         # the compiled tick: the trial starts at k_start (the TOP reports running throughout)
         flags = T.IN_SIM | T.IN_LOG | (T.IN_MAY_START if k == k_start else 0) | (T.IN_RECORD if k > k_start else 0)
-        r = T.op_tick(h, rows, t, t0, flags)
+        r = T.op_tick(h, rows, t, t0, flags, 0)
         res = r >> T.RES_SHIFT
         if k == k_start:
             assert res & T.RES_STARTED and arrays.out[T.OUT_T0] == t
@@ -101,10 +101,10 @@ def test_a_non_finite_reading_of_a_real_device_renders_zero_force_and_sends_noth
     station, side, tally, model, rec = _parts(sc, 16)
     h, arrays = T.make_op_tick(station, side, tally, model, rec, float(sc.world.device_f_max_n))
     arrays.xin[:] = (0.0, 0.0, 0.1, 0.0, 0.0, 0.0)
-    r = T.op_tick(h, np.zeros((0, M.MSG_LEN)), 0.0, math.nan, 0)
+    r = T.op_tick(h, np.zeros((0, M.MSG_LEN)), 0.0, math.nan, 0, 0)
     assert r & 0xFF == 1 and r >> T.RES_SHIFT & T.RES_WATCH  # the first tick is supervised
     arrays.xin[2] = math.nan
-    r = T.op_tick(h, np.zeros((0, M.MSG_LEN)), 0.001, math.nan, 0)
+    r = T.op_tick(h, np.zeros((0, M.MSG_LEN)), 0.001, math.nan, 0, 0)
     res = r >> T.RES_SHIFT
     assert r & 0xFF == 0 and res & T.RES_FAULT and res & T.RES_BAD_ROWS
     assert arrays.ctr[T.CTR_BAD_ROWS] == 1 and tuple(arrays.out[:3]) == (0.0, 0.0, 0.0)
@@ -119,7 +119,7 @@ def test_rows_beyond_the_inbox_are_counted_not_applied_and_still_tallied():
     cap = station.inbox.shape[0]
     rows = np.stack([Telemetry(i + 1, 0.0, (0.0, 0.0, 0.1), (0.0, 0.0, 0.0), -1, 0.0, 0.0, 0).to_row()
                      for i in range(cap + 44)])
-    T.op_tick(h, rows, 0.0, math.nan, T.IN_SIM)
+    T.op_tick(h, rows, 0.0, math.nan, T.IN_SIM, 0)
     assert arrays.ctr[T.CTR_INBOX_DROPPED] == 44
     assert station.st[0]["rx_telemetry"] == cap and station.st[0]["tele_seq"] == cap  # the inbox's rows applied
     assert tally.telemetry.received == cap + 44 and tally.telemetry.last == cap + 44  # what arrived, all of it

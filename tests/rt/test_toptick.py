@@ -52,7 +52,7 @@ def test_the_kernel_is_the_station_and_the_world_tick_for_tick():
         frames += frame is not None
         f, out = s_ref.step(t, xs, vs, fm, rows, ranges=ranges, frame=frame)
         w_ref.actuate(f)
-        n_out, flags = TT.top_tick_sim(h, rows, True, True, k % 4 == 0, t, k, 0.0)
+        n_out, flags = TT.top_tick_sim(h, rows, True, True, k % 4 == 0, t, k, 0)
         sent_ref.append(out[:, :M.V_T_WALL])  # the kernel also stamps the wall-clock capture time
         sent_k.append(s_k.outbox[:n_out, :M.V_T_WALL].copy())
         assert flags & TT.FLAG_FAULT == 0
@@ -79,7 +79,7 @@ def ext():
 
 
 def _tick_ext(h, station, rows, t, x, v=(0.0, 0.0, 0.0), f=(0.0, 0.0, 0.0), arm_ok=True, check=True):
-    return TT.top_tick_ext(h, rows, True, arm_ok, check, False, t, *x, *v, *f, station._no_ranges, station._no_frame, False)
+    return TT.top_tick_ext(h, rows, True, arm_ok, check, False, t, *x, *v, *f, station._no_ranges, station._no_frame, False, 0)
 
 
 def test_a_non_finite_reading_stops_the_robot_with_zero_force(ext):

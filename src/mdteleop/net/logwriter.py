@@ -12,6 +12,7 @@ never from the network.
 
 from __future__ import annotations
 
+import math
 import os
 import pickle
 import signal
@@ -52,6 +53,8 @@ def main(argv: list[str] | None = None) -> int:
         os.nice(5)
     except OSError:
         pass
+    import numpy as np
+
     from mdteleop.net import mcaplog as L
 
     fd = int(args[0])
@@ -60,9 +63,38 @@ def main(argv: list[str] | None = None) -> int:
     records: dict[int, tuple] = {}  # channel id -> (encoder, values struct)
     row_values = struct.Struct(f"<{L.MSG_LEN}d")
     row_head = struct.Struct("<Hq")
+    block_head = struct.Struct("<3xI")
+    blocks: dict[int, list] = {}  # block number -> its channels: ("row", topic or None) or ("record", channel id)
+    row_topics: set[str] = set()  # row topics registered (with their message type's schema)
+
+    def write_row(vals: list, t: int, topic: str | None) -> None:
+        cls = L.MESSAGE_CLASSES.get(int(vals[L.F_TYPE])) if math.isfinite(vals[L.F_TYPE]) else None
+        if cls is None:
+            return  # the parent checks the type of what it writes; nothing else reaches a block
+        tp = topic or L.TOPIC_OF_TYPE[int(vals[L.F_TYPE])]
+        if tp not in row_topics:
+            row_topics.add(tp)
+            logger.register_topic(tp, L.message_schema(cls))
+        data, pub = L._ROW_ENCODERS[int(vals[L.F_TYPE])](vals)
+        logger.write_encoded(tp, data, t, pub if pub is not None else t)
+
     try:
         for body in _frames(sys.stdin.fileno()):
             op = body[0]
+            if op == L.OP_BLOCK and logger is not None:
+                dests = blocks.get(block_head.unpack_from(body, 1)[0], ())
+                payload = np.frombuffer(body, dtype=np.float64, offset=1 + block_head.size)
+                for ch, t, vals in L._block_items(payload):
+                    kind, x = dests[ch]
+                    if kind == "row":
+                        write_row(vals, t, x)
+                        continue
+                    try:
+                        data = records[x][0](vals)
+                    except ValueError:  # a record of the wrong length (a robot's ranges): left out, not fatal
+                        continue
+                    logger.write_encoded(topics[x], data, t)
+                continue
             if op == L.OP_ROW and logger is not None:
                 ch, t = row_head.unpack_from(body, 1)
                 vals = row_values.unpack_from(body, 1 + row_head.size)
@@ -94,6 +126,11 @@ def main(argv: list[str] | None = None) -> int:
             elif kind == "record":
                 _, ch, fields, fmt = msg
                 records[ch] = (L.record_encoder(fields, fmt), struct.Struct(f"<{len(fields)}d"))
+            elif kind == "block":
+                _, bid, start, dests = msg
+                known = blocks.setdefault(bid, [])
+                del known[start:]
+                known.extend(dests)
             elif kind == "json":
                 _, topic, obj, t, pub = msg
                 logger.write_json(topic, obj, t, pub)

@@ -225,7 +225,19 @@ class McapLogger:
         self._last_flush = time.monotonic_ns()
         self._closed = False
         self.messages = 0
+        self.dropped = 0  # entries of a LogBlock that did not fit (and, in a ProcessLogger, messages its queue refused)
+        self._adopted: list[LogBlock] = []  # blocks whose entries close() writes before the end of the file
         self._atexit = _register_close(self)
+
+    def adopt_block(self, block: LogBlock) -> None:
+        """Write what ``block`` holds when the log is closed (a runtime's last ticks, if it did not
+        hand them over itself)."""
+        self._adopted.append(block)
+
+    def _write_adopted(self) -> None:
+        for b in self._adopted:
+            if b.fill[FILL_ENTRIES] or b.fill[FILL_DROPPED]:
+                self.write_block(b)
 
     # ---- channels
 
@@ -317,6 +329,10 @@ class McapLogger:
         for r in np.atleast_2d(rows):
             self.write_row(r, t)
 
+    def write_block(self, block: LogBlock) -> None:
+        """Write the entries of a :class:`LogBlock` (encoded here) and empty it."""
+        _write_entries(self, block)
+
     def write_stats(self, stats: Any, log_time_ns: int | None = None) -> None:
         """Write a :class:`~mdteleop.rt.loop.LoopStats` (or its dict) on ``/rt/stats``."""
         d = stats.as_dict() if hasattr(stats, "as_dict") else dict(stats)
@@ -345,6 +361,8 @@ class McapLogger:
 
     def close(self) -> None:
         """Finish the file (last chunk, summary, footer) and close it; safe to call twice."""
+        if not self._closed:
+            self._write_adopted()
         with self._lock:
             if self._closed:
                 return
@@ -493,6 +511,101 @@ class RecordChannel:
         self.logger.write_record(self, values, log_time_ns)
 
 
+# ---- log blocks: the entries of many ticks handed to the logger in one call
+
+LOG_BLOCK_HEAD = 3  # slots ahead of an entry's values: block channel, log time [ns], number of values
+LOG_BLOCK_SLOTS = 1 << 14  # default size of a LogBlock [float64 slots] (128 KiB: ~500 trace records)
+LOG_BLOCK_MIN_SLOTS, LOG_BLOCK_MAX_SLOTS = 256, 1 << 20  # the bounds of a LogBlock's size [slots]
+FILL_USED, FILL_ENTRIES, FILL_DROPPED = 0, 1, 2  # LogBlock.fill: slots used, entries, entries refused (full)
+
+
+class LogBlock:
+    """Log entries of several ticks, written by compiled code, handed to a logger in one call.
+
+    Writing one message through a logger costs its caller 3-6 µs of Python (a frame built, a
+    queue appended); a control tick's compiled code writes its rows and records into this
+    preallocated buffer instead (``rt.common.log_entry``, ``log_row``: each entry
+    :data:`LOG_BLOCK_HEAD` int64 slots, its block channel, log time [ns] and number of values,
+    then the values as float64), and the runtime hands the block to :func:`write_block` every
+    few ticks. ``slots`` [float64 slots] bounds it (:data:`LOG_BLOCK_MIN_SLOTS` ..
+    :data:`LOG_BLOCK_MAX_SLOTS`); an entry that does not fit is dropped and counted
+    (``fill[FILL_DROPPED]``), never waited for. Block channel 0 is a message row on its
+    type's default topic (:data:`TOPIC_OF_TYPE`); :meth:`row_topic` and :meth:`record`
+    give the ids of the other destinations.
+    """
+
+    ROW = 0
+
+    def __init__(self, slots: int = LOG_BLOCK_SLOTS) -> None:
+        if not LOG_BLOCK_MIN_SLOTS <= slots <= LOG_BLOCK_MAX_SLOTS:
+            raise ValueError(f"log block of {slots} slots not in {LOG_BLOCK_MIN_SLOTS}..{LOG_BLOCK_MAX_SLOTS}")
+        self.buf = np.zeros(int(slots))
+        self.ibuf = self.buf.view(np.int64)  # the same memory: the entries' int64 head slots
+        self.fill = np.zeros(3, dtype=np.int64)
+        self.channels: list = [None]  # block channel -> None (row, default topic), a topic (row), a RecordChannel
+
+    def row_topic(self, topic: str) -> int:
+        """The block channel of message rows written on ``topic`` instead of their default one."""
+        if topic not in self.channels:
+            self.channels.append(topic)
+        return self.channels.index(topic)
+
+    def record(self, channel: RecordChannel) -> int:
+        """The block channel of ``channel``'s records (registered with the logger it writes to)."""
+        for i, c in enumerate(self.channels):
+            if c is channel:
+                return i
+        self.channels.append(channel)
+        return len(self.channels) - 1
+
+    @property
+    def entries(self) -> int:
+        return int(self.fill[FILL_ENTRIES])
+
+    def clear(self) -> None:
+        self.fill[:] = 0
+
+    def items(self) -> Iterator[tuple[int, int, list[float]]]:
+        """The entries in the order written: (block channel, log time [ns], values)."""
+        return _block_items(self.buf[: int(self.fill[FILL_USED])])
+
+
+def _block_items(buf: np.ndarray) -> Iterator[tuple[int, int, list[float]]]:
+    vals = buf.tolist()
+    ints = buf.view(np.int64).tolist()
+    p, end = 0, len(vals)
+    while p + LOG_BLOCK_HEAD <= end:
+        n = ints[p + 2]
+        yield ints[p], ints[p + 1], vals[p + LOG_BLOCK_HEAD : p + LOG_BLOCK_HEAD + n]
+        p += LOG_BLOCK_HEAD + n
+
+
+def write_block(log, block: LogBlock) -> None:
+    """Hand ``block``'s entries to ``log`` and empty it: in one call to a logger that takes
+    blocks (:meth:`McapLogger.write_block`, :meth:`ProcessLogger.write_block`), else one
+    ``write_row`` / ``write_record`` per entry (any other log, e.g. a live view)."""
+    take = getattr(log, "write_block", None)
+    if take is not None:
+        take(block)
+        return
+    _write_entries(log, block)
+
+
+def _write_entries(log, block: LogBlock) -> None:
+    chans = block.channels
+    if block.fill[FILL_DROPPED] and hasattr(log, "dropped"):
+        log.dropped += int(block.fill[FILL_DROPPED])
+    try:
+        for ch, t, vals in block.items():
+            c = chans[ch]
+            if c is None or isinstance(c, str):
+                log.write_row(np.asarray(vals), t, c)
+            else:
+                log.write_record(c, vals, t)
+    finally:
+        block.clear()
+
+
 def _register_close(logger: McapLogger):
     ref = weakref.ref(logger)
 
@@ -614,6 +727,8 @@ FRAME = struct.Struct("<I")
 OP_PICKLE = 0  # a pickled tuple: ("open", ...), ("schema", ...), ("record", ...), ("json", ...), ("msg", ...)
 OP_ROW = 1  # a message row: channel id (u16), topic-or-default flag, log time [ns] (i64), MSG_LEN float64
 OP_RECORD = 2  # a record of a RecordChannel: channel id (u16), log time [ns] (i64), its values as float64
+OP_BLOCK = 3  # the entries of a LogBlock: block number (u32), then its used slots as they are (LogBlock layout)
+BLOCK_FRAME = struct.Struct("<IB3xI")  # the values start 8 bytes into the body: aligned
 ROW_FRAME = struct.Struct(f"<IBHq{MSG_LEN}d")
 RECORD_HEAD = struct.Struct("<IBHq")
 
@@ -708,7 +823,7 @@ class ProcessLogger(McapLogger):
         self._next_id = 1
         self._row_channels: dict[tuple[int, str | None], int] = {}
         self._record_frames: dict[int, struct.Struct] = {}
-        self.dropped = 0
+        self._blocks: dict[int, tuple[LogBlock, int]] = {}  # id(block) -> (block, block channels the writer knows)
         self.queue_max_bytes = 0  # the largest queue seen [bytes]
         self.pipe_error: str | None = None
         self._init_common(station, flush_interval_s)
@@ -821,6 +936,40 @@ class ProcessLogger(McapLogger):
                 self.messages += 1
             self._push()
 
+    def write_block(self, block: LogBlock) -> None:
+        """Queue a :class:`LogBlock`'s entries as one frame (its used slots as they are; the writer
+        process decodes and encodes them) and empty the block. A block that does not fit the
+        queue is dropped and its entries counted, like a message."""
+        fill = block.fill
+        n = int(fill[FILL_ENTRIES])
+        with self._lock:
+            if self._closed:
+                raise ValueError(f"log file {self.path} is closed")
+            self.dropped += int(fill[FILL_DROPPED])
+            if n:
+                bid = id(block)
+                known = self._blocks.get(bid, (block, 0))[1]
+                if known < len(block.channels):  # destinations new since the last hand-off: tell the writer
+                    self._send(("block", bid & 0xFFFFFFFF, known, [self._block_dest(c) for c in block.channels[known:]]))
+                    self._blocks[bid] = (block, len(block.channels))
+                used = int(fill[FILL_USED])
+                body = block.buf[:used].tobytes()
+                if self._enqueue(BLOCK_FRAME.pack(BLOCK_FRAME.size - 4 + len(body), OP_BLOCK, bid & 0xFFFFFFFF) + body):
+                    self.messages += n
+                else:
+                    self.dropped += n - 1  # _enqueue counted one
+                self._push()
+            fill[:] = 0
+
+    def _block_dest(self, c) -> tuple:
+        """A block channel as the writer process knows it: ("row", topic or None) or ("record", channel id)."""
+        if c is None or isinstance(c, str):
+            return ("row", c)
+        ch = self._channels.get(c.topic)
+        if ch is None or ch not in self._record_frames:
+            raise KeyError(f"record topic {c.topic!r} is not registered with this logger")
+        return ("record", ch)
+
     def write_json(self, topic: str, obj: dict, log_time_ns: int | None = None, publish_time_ns: int | None = None) -> None:
         """Queue a JSON record (pickled; the writer process encodes it)."""
         if not isinstance(obj, dict):
@@ -858,6 +1007,8 @@ class ProcessLogger(McapLogger):
         in all; a writer that takes no data for that long is killed, its file left unfinished)."""
         import select
 
+        if not self._closed:
+            self._write_adopted()
         with self._lock:
             if self._closed:
                 return

@@ -65,14 +65,20 @@ class ClockOffsetEstimator:
     def add_one_way(self, t_local_s: float, t_peer_send_s: float) -> None:
         """A datagram sent at peer time ``t_peer_send_s`` was received at local time ``t_local_s``."""
         diff = t_local_s - t_peer_send_s
-        if not math.isfinite(diff):
-            return
+        if math.isfinite(diff):
+            self.add_one_way_min(t_local_s, diff, 1)
+
+    def add_one_way_min(self, t_local_s: float, diff_min_s: float, n: int) -> None:
+        """``n`` one-way samples received at the same local time ``t_local_s`` [s], the smallest
+        (finite) ``t_local - t_peer_send`` of them ``diff_min_s`` [s]: the same as ``n`` calls of
+        :meth:`add_one_way` (one bucket, one minimum), for the TOP's compiled tick, which gathers
+        the samples of a tick's commands."""
         b = self._bucket(t_local_s)
         cur = self._ow.get(b)
-        if cur is None or diff < cur:
-            self._ow[b] = diff
+        if cur is None or diff_min_s < cur:
+            self._ow[b] = diff_min_s
             self._expire(b)
-        self.samples += 1
+        self.samples += n
 
     def add_rtt(self, t_local_s: float, rtt_s: float) -> None:
         """A round-trip sample [s] measured at local time ``t_local_s``."""

@@ -14,7 +14,7 @@ from typing import Any, Callable, TextIO
 
 from numba import njit
 
-from mdteleop.net.mcaplog import McapLogger
+from mdteleop.net.mcaplog import LOG_BLOCK_SLOTS, LogBlock, McapLogger
 from mdteleop.rt.loop import LoopStats, RtLoop
 from mdteleop.signals import SignalExit
 
@@ -79,6 +79,49 @@ def keep_finite_rows(rows, n: int) -> int:
     return kept
 
 
+LOG_HANDOFF_TICKS = 16  # a runtime hands its log block to the log every this many ticks (a power of two)
+
+
+def open_block(log, slots: int = LOG_BLOCK_SLOTS) -> LogBlock:
+    """A :class:`~mdteleop.net.mcaplog.LogBlock` of ``slots`` for a runtime's compiled tick,
+    adopted by ``log`` where it can (its entries are written when the log is closed, whatever
+    the runtime did). The bound: at the default size and :data:`LOG_HANDOFF_TICKS` a tick
+    may write ~500 slots (a trace record is 31, a message row 19) before the block is half full,
+    which the tick reports, and then it is handed over at once."""
+    block = LogBlock(slots)
+    adopt = getattr(log, "adopt_block", None)
+    if adopt is not None:
+        adopt(block)
+    return block
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def log_entry(buf, ibuf, fill, ch: int, t_ns: int, n: int) -> int:
+    """Reserve an entry of ``n`` values on block channel ``ch`` at log time ``t_ns`` [ns] in a
+    ``net.mcaplog.LogBlock`` (``buf`` its float64 slots, ``ibuf`` their int64 view, ``fill``);
+    returns the slot of its first value, or -1 when the block is full (the entry is counted as
+    dropped: the tick never waits for the log). Compiled; the ticks inline it."""
+    p = fill[0]
+    if p + 3 + n > buf.shape[0]:
+        fill[2] += 1
+        return -1
+    ibuf[p] = ch
+    ibuf[p + 1] = t_ns
+    ibuf[p + 2] = n
+    fill[0] = p + 3 + n
+    fill[1] += 1
+    return p + 3
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def log_row(buf, ibuf, fill, ch: int, t_ns: int, row) -> None:
+    """A message row (its MSG_LEN values) as an entry of a log block (:func:`log_entry`)."""
+    i = log_entry(buf, ibuf, fill, ch, t_ns, row.shape[0])
+    if i >= 0:
+        for j in range(row.shape[0]):
+            buf[i + j] = row[j]
+
+
 class Reporter:
     """Events of one station: one line ``"<station>: <text>"`` on ``stream`` (stderr) and a
     record on the log's ``/events`` topic; :attr:`counts` counts them by kind.
@@ -131,7 +174,8 @@ def log_status(log) -> dict | None:
     status = getattr(log, "status", None)
     if status is not None:
         return status()
-    return {"messages": getattr(log, "messages", 0), "dropped": 0, "writer": "closed" if log.closed else "in-process"}
+    return {"messages": getattr(log, "messages", 0), "dropped": getattr(log, "dropped", 0),
+            "writer": "closed" if log.closed else "in-process"}
 
 
 class LogWatch:
@@ -249,8 +293,10 @@ class LoopDriver:
             self.reporter.event("warning", "warning: real-time scheduling (SCHED_FIFO) unavailable; running with normal priority")
         self._caught = []
 
-    def run(self, tick: Callable[[float, int], bool | None], duration_s: float | None = None) -> LoopStats:
-        """Run ``tick(t_s, k)`` until it returns False, ``duration_s`` [s] passed or :meth:`stop`."""
+    def run(self, tick: Callable[[float, int], bool | None], duration_s: float | None = None, *,
+            on_end: Callable[[], None] | None = None) -> LoopStats:
+        """Run ``tick(t_s, k)`` until it returns False, ``duration_s`` [s] passed or :meth:`stop`;
+        ``on_end()`` after the loop, before the statistics record (the runtime's last log entries)."""
         self._user_tick = tick
         if self.log is not None:
             self.log.register_topic(TOPIC_PROGRESS, PROGRESS_SCHEMA)
@@ -263,6 +309,8 @@ class LoopDriver:
                 stats = self.loop.run(duration_s)
         finally:
             gc.unfreeze()
+            if on_end is not None:
+                on_end()
         if self.log is not None and not self.log.closed:
             self.log.write_stats(stats)
         return stats

@@ -37,18 +37,19 @@ from __future__ import annotations
 
 import math
 import time
+from time import time_ns
 from typing import Callable
 
 import numpy as np
 
 from mdteleop import __version__
 from mdteleop.config import Scenario
-from mdteleop.core import messages as M
 from mdteleop.net.link import Link
-from mdteleop.net.mcaplog import McapLogger, RecordChannel
+from mdteleop.net.mcaplog import LogBlock, McapLogger, RecordChannel, write_block
 from mdteleop.net.udp import UdpEndpoint, parse_hostport
 from mdteleop.rt import optick as T
 from mdteleop.rt.common import (
+    LOG_HANDOFF_TICKS,
     TOPIC_TRIAL,
     TRIAL_SCHEMA,
     LogWatch,
@@ -57,6 +58,7 @@ from mdteleop.rt.common import (
     StopSignals,
     clean_json,
     log_status,
+    open_block,
 )
 from mdteleop.rt.devices import Display, HapticDevice, SimulatedDevice
 from mdteleop.rt.loop import LoopStats
@@ -191,16 +193,9 @@ class OpRuntime:
         self._t0 = math.nan  # t0_s as a float (NaN before the trial), for the compiled tick
         # the simulated operator's side steps inside the compiled tick; a real device gets a scratch side
         side = self.device.side if self._sim_device else OperatorSide(sc, np.random.default_rng(0))
-        self._h, arrays = T.make_op_tick(self.station, side, self.tally, self.model, self.recorder, self.f_max_n)
-        self._tick_flags = T.IN_SIM if self._sim_device else 0
-        self._xin, self._ctr, self._out, self._trace_row = arrays.xin, arrays.ctr, arrays.out, arrays.trace
-        self._out1 = self.station.outbox[:1]  # the usual one command, without a slice per tick
-        # a device without a button of its own (the default method) is not asked at every tick
-        self._has_button = type(self.device).arm_pressed is not HapticDevice.arm_pressed
-        self._t_last = sc.max_duration_s - 1e-9  # [s] a trial whose next tick reaches this is over
-        self._plain_advance = self._sim_device and console is None  # nothing but the two tests above ends a trial
         self._trace: RecordChannel | None = None
-        self._log_watch = LogWatch(self.reporter, log)
+        self._block: LogBlock | None = None
+        trace_ch = 0
         if log is not None:
             self._trace = RecordChannel(log, TOPIC_OP_TRACE, OP_TRACE_FIELDS, title="mdteleop.OpTrace",
                                         description="OP per tick: t_s trial time (NaN before the trial), master position "
@@ -209,6 +204,20 @@ class OpRuntime:
                                         "[N/m], penetration [m], model jump [N], displayed video frame, delay estimate "
                                         "[s], passivity energy [J], link gain, TOP status (0 running, 1 hold, 2 stop).")
             log.register_topic(TOPIC_TRIAL, TRIAL_SCHEMA)
+            # the compiled tick writes the received rows and the trace record into the block; the
+            # tick hands it to the log every LOG_HANDOFF_TICKS ticks
+            self._block = open_block(log)
+            trace_ch = self._block.record(self._trace)
+        self._h, arrays = T.make_op_tick(self.station, side, self.tally, self.model, self.recorder, self.f_max_n,
+                                         self._block, trace_ch)
+        self._tick_flags = T.IN_SIM if self._sim_device else 0
+        self._xin, self._ctr, self._out, self._trace_row = arrays.xin, arrays.ctr, arrays.out, arrays.trace
+        self._out1 = self.station.outbox[:1]  # the usual one command, without a slice per tick
+        # a device without a button of its own (the default method) is not asked at every tick
+        self._has_button = type(self.device).arm_pressed is not HapticDevice.arm_pressed
+        self._t_last = sc.max_duration_s - 1e-9  # [s] a trial whose next tick reaches this is over
+        self._plain_advance = self._sim_device and console is None  # nothing but the two tests above ends a trial
+        self._log_watch = LogWatch(self.reporter, log)
 
     # ---- information
 
@@ -374,8 +383,8 @@ class OpRuntime:
         if self._arm_pending:
             self._arm_tick(t_s)
 
-        flags = self._tick_flags
         ph = self.phase
+        flags = self._tick_flags | (ph << T.IN_PHASE_SHIFT)
         if ph == PH_RUNNING or ph == PH_SETTLING:
             flags |= T.IN_RECORD
         elif ph == PH_ARMING and not self._arm_pending:
@@ -387,7 +396,7 @@ class OpRuntime:
         if not self._sim_device:
             x, v = self.device.read()
             self._xin[:] = (x[0], x[1], x[2], v[0], v[1], v[2])
-        r = T.op_tick(self._h, rows, t_s, self._t0, flags)
+        r = T.op_tick(self._h, rows, t_s, self._t0, flags, time_ns() if log is not None else 0)
         n_out = r & 0xFF
         if n_out and self.link.established:
             self.link.send_rows(self._out1 if n_out == 1 else self.station.outbox[:n_out])
@@ -414,12 +423,10 @@ class OpRuntime:
             if ph != PH_DONE:
                 self._advance(t_s, t_trial, (res & T.RES_DONE) != 0 if self._sim_device else self.device.done)
         if log is not None:
-            if len(rows) and (decim or res & T.RES_MODEL_ROWS):
-                self._log_rows(rows, decim)
-            if decim:
-                vals = self._trace_row.tolist()
-                vals[2] = self.phase
-                self._trace.write(vals)
+            if decim and self.phase != ph and self._ctr[T.CTR_TRACE_AT] >= 0:  # the trace has the phase after the tick
+                self._block.buf[self._ctr[T.CTR_TRACE_AT] + 2] = self.phase
+            if k & (LOG_HANDOFF_TICKS - 1) == 0 or res & T.RES_LOG_FULL:
+                write_block(log, self._block)
             if t_s >= self._next_state_s:
                 self._next_state_s = t_s + 0.1
                 log.write_json(TOPIC_OP_STATE, self.snapshot())
@@ -453,13 +460,6 @@ class OpRuntime:
         display = Display(bool(s["video_contact"]), (float(s["video_x"]), float(s["video_y"]), float(s["video_z"])),
                           bool(s["link_stale"]), int(s["top_status"]))
         self.device.output(t_trial, (float(o[T.OUT_FX]), float(o[T.OUT_FY]), float(o[T.OUT_FZ])), display)
-
-    def _log_rows(self, rows, decim: bool) -> None:
-        """The received rows to the log: all at a decimated tick, model updates always (a TOP's COMMAND rows never)."""
-        log = self.log
-        for r, typ in zip(rows, rows[:, M.F_TYPE].tolist()):
-            if typ != M.MSG_COMMAND and (decim or typ == M.MSG_STIFFNESS or typ == M.MSG_PLANE):
-                log.write_row(r)
 
     @property
     def inbox_dropped(self) -> int:
@@ -563,7 +563,7 @@ class OpRuntime:
                 took = T.warm_up_op_tick(self.sc)  # the station and the simulated operator run inside it
                 if took > 1.0:
                     self.reporter.line(f"compiled the control code in {took:.1f} s (first run after an install or upgrade)")
-                self._stats = drv.run(self.tick)
+                self._stats = drv.run(self.tick, on_end=self.flush_log)
             finally:
                 self.shutdown()
         return self._stats
@@ -574,12 +574,19 @@ class OpRuntime:
         sig = getattr(self, "_signals", None)
         return None if sig is None else sig.signum
 
+    def flush_log(self) -> None:
+        """Hand the log entries the ticks gathered to the log (at the loop's end; the ticks do it every
+        ``LOG_HANDOFF_TICKS``)."""
+        if self._block is not None and not self.log.closed:
+            write_block(self.log, self._block)
+
     def shutdown(self) -> None:
         """Forces off and BYE to the TOP (idempotent), at the end of the loop however it ended
         (trial done, failure, signal); :meth:`close` releases the device."""
         if getattr(self, "_shut", False):
             return
         self._shut = True
+        self.flush_log()
         try:
             self.device.forces_off()
         except Exception as e:  # noqa: BLE001 - a failing device must not keep the BYE from the TOP
@@ -639,6 +646,7 @@ class OpRuntime:
         """Put the final result into the log (``/metrics`` flat, ``/metrics/trial`` whole)."""
         if self.log is None or self.log.closed:
             return
+        self.flush_log()
         self.log.write_json(TOPIC_TRIAL, payload)
         flat = {k: v for k, v in payload["metrics"].items() if isinstance(v, (int, float, bool)) or v is None}
         flat.update({f"rt_{k}": v for k, v in self.snapshot().items() if not isinstance(v, str)})

@@ -28,7 +28,7 @@ from numba import njit, types
 from numba.experimental import structref
 
 from mdteleop.core import messages as M
-from mdteleop.rt.common import keep_finite_rows, limit_force
+from mdteleop.rt.common import keep_finite_rows, limit_force, log_entry, log_row
 from mdteleop.sim import operator as O
 from mdteleop.stations import op as OPS
 from mdteleop.stations import top as TOPS
@@ -140,6 +140,8 @@ FIELDS = (
     "state_words", "rec_idx", "rec_words", "rec_inputs", "rec_fill",
     # the decimated log row (OP_TRACE_FIELDS), the force limit [N], int counters, float outputs
     "trace", "f_max", "ctr", "out",
+    # the log block (net.mcaplog.LogBlock: slots, their int64 view, fill) and its channels (LOG_*)
+    "log_buf", "log_ibuf", "log_fill", "log_ch",
 )
 structref.define_proxy(OpTick, OpTickType, list(FIELDS))
 
@@ -148,6 +150,7 @@ IN_SIM = 1  # the simulated device: read it and step the simulated operator in t
 IN_MAY_START = 2  # arming and no re-arm pending: the trial starts when the TOP reports running
 IN_RECORD = 4  # the trial is running or settling: record the tick (once started)
 IN_LOG = 8  # a decimated log tick: fill the trace row
+IN_PHASE_SHIFT = 8  # flags >> IN_PHASE_SHIFT: the runtime's phase (the trace record's "phase")
 
 # flags of the result (result >> RES_SHIFT); the low bits are the number of commands to send
 RES_SHIFT = 8
@@ -158,10 +161,16 @@ RES_MODEL_ROWS = 8  # STIFFNESS or PLANE rows received (logged at every tick)
 RES_FAULT = 16  # the device reading is not finite
 RES_DONE = 32  # the simulated operator is done
 RES_BAD_ROWS = 64  # outgoing rows with NaN/Inf dropped (counted in ctr[CTR_BAD_ROWS])
+RES_LOG_FULL = 128  # the log block is more than half full: hand it to the logger now
+
+# log_ch: logging on (0/1), the block channel of the trace record
+LOG_ON, LOG_TRACE = range(2)
+LOG_CH_LEN = 2
 
 # ctr: int64 counters and the supervision's last values
 CTR_BAD_ROWS, CTR_INBOX_DROPPED, CTR_PREV_STALE, CTR_PREV_STATUS, CTR_PREV_TELE, CTR_PREV_EVER = range(6)
-N_CTR = 6
+CTR_TRACE_AT = 6  # the log block slot of this tick's trace record (-1: none): the runtime corrects its phase there
+N_CTR = 7
 # out: float64 values Python reads when it needs them
 OUT_FX, OUT_FY, OUT_FZ, OUT_T0, OUT_XM, OUT_VM = 0, 1, 2, 3, 4, 7
 N_OUT = 10
@@ -177,9 +186,11 @@ def set_recorder_chunk(h, words, inputs) -> None:
 
 
 @njit(cache=True, error_model="numpy")
-def op_tick(h, rows, t_s, t0_s, flags):
+def op_tick(h, rows, t_s, t0_s, flags, t_ns):
     """One OP tick at station time ``t_s`` [s]; ``rows`` the message rows received (n, MSG_LEN),
-    ``t0_s`` the station time the trial started at [s] (NaN: not yet), ``flags`` the ``IN_*`` bits.
+    ``t0_s`` the station time the trial started at [s] (NaN: not yet), ``flags`` the ``IN_*`` bits
+    and the phase, ``t_ns`` the log time [ns] of the tick's log entries (with the log on: every
+    received row of a logged tick but a TOP's commands, model updates always, the trace record).
 
     In the order of :meth:`~mdteleop.rt.op.OpRuntime.tick`: rows (a TOP's COMMAND rows are
     dropped; the others counted, tracked and copied into the bounded inbox), device reading,
@@ -197,13 +208,18 @@ def op_tick(h, rows, t_s, t0_s, flags):
     inbox = h.inbox
     cap = inbox.shape[0]
     n_in = 0
+    logging = h.log_ch[LOG_ON] != 0
+    decim = (flags & IN_LOG) != 0
     for i in range(rows.shape[0]):
         r = rows[i]
         typ = r[M.F_TYPE]
         if typ == M.MSG_COMMAND:  # a TOP never sends commands: dropped
             continue
-        if typ == M.MSG_STIFFNESS or typ == M.MSG_PLANE:
+        model = typ == M.MSG_STIFFNESS or typ == M.MSG_PLANE
+        if model:
             res |= RES_MODEL_ROWS
+        if logging and (decim or model):
+            log_row(h.log_buf, h.log_ibuf, h.log_fill, 0, t_ns, r)
         tally_row(h.tally, r)
         track_model_row(h.cells, h.cell_seq, r)
         if n_in < cap:
@@ -272,10 +288,10 @@ def op_tick(h, rows, t_s, t0_s, flags):
         fill[0] += 1
         if fill[0] >= h.rec_words.shape[0]:
             res |= RES_REC_FULL
-    # --- log row (OP_TRACE_FIELDS; the phase is Python's, filled in there)
-    if (flags & IN_LOG) != 0:
+    # --- log row (OP_TRACE_FIELDS; the phase is the runtime's at the call, corrected by it if it changes)
+    if decim:
         g = h.trace
-        g[0], g[1], g[2] = t_trial, t_s, 0.0
+        g[0], g[1], g[2] = t_trial, t_s, float(flags >> IN_PHASE_SHIFT)
         g[3], g[4], g[5], g[6], g[7], g[8] = xmx, xmy, xmz, vmx, vmy, vmz
         g[9], g[10], g[11], g[12] = fx, fy, fz, math.sqrt(fx * fx + fy * fy + fz * fz)
         g[13], g[14], g[15], g[16] = s.xs_x, s.xs_y, s.xs_z, s.fe_n
@@ -283,29 +299,46 @@ def op_tick(h, rows, t_s, t0_s, flags):
         g[22], g[23], g[24], g[25] = s.video_contact, s.video_x, s.video_y, s.video_z
         g[26], g[27], g[28], g[29], g[30] = s.delay_est_s, s.energy_j, s.link_gain, stale, status
         g[31], g[32] = s.cell_measured, s.arm_request
+        if logging:
+            buf = h.log_buf
+            j = log_entry(buf, h.log_ibuf, h.log_fill, h.log_ch[LOG_TRACE], t_ns, N_TRACE)
+            ctr[CTR_TRACE_AT] = j
+            if j >= 0:
+                for i in range(N_TRACE):
+                    buf[j + i] = g[i]
+    if logging and h.log_fill[0] * 2 > h.log_buf.shape[0]:
+        res |= RES_LOG_FULL
     return n_ok | (res << RES_SHIFT)
 
 
 N_TRACE = 33  # len(rt.op.OP_TRACE_FIELDS)
 
 
-def make_op_tick(station, side, tally, model, recorder, f_max_n: float):
+def make_op_tick(station, side, tally, model, recorder, f_max_n: float, block=None, trace_channel: int = 0):
     """The handle of one OP runtime: ``station`` its ``OpStation``, ``side`` the simulated
     operator's ``OperatorSide`` (for a real device a scratch one that is never stepped: the
     handle's field types must not depend on the device, or the call would compile once more),
     ``tally`` / ``model`` / ``recorder`` its ``rt.trial`` LinkTally / ModelTracker / OpRecorder,
-    ``f_max_n`` the device maximum force [N].
+    ``f_max_n`` the device maximum force [N]; ``block`` the ``net.mcaplog.LogBlock`` the tick writes
+    its log entries into and ``trace_channel`` its block channel of the trace record (None: no log).
 
     Returns (handle, arrays): ``arrays`` holds the handle's own arrays for Python (a
     structref's fields are not attributes of its Python proxy): ``xin``, ``ctr``, ``out``, ``trace``."""
     arrays = SimpleNamespace(xin=np.zeros(6), ctr=np.zeros(N_CTR, dtype=np.int64), out=np.zeros(N_OUT),
                              trace=np.zeros(N_TRACE))
-    arrays.ctr[CTR_PREV_STALE:] = -2  # nothing seen yet: the first tick is supervised
+    arrays.ctr[CTR_PREV_STALE:CTR_PREV_EVER + 1] = -2  # nothing seen yet: the first tick is supervised
+    arrays.ctr[CTR_TRACE_AT] = -1
+    log_ch = np.zeros(LOG_CH_LEN, dtype=np.int64)
+    if block is None:  # a block that is never written (the field types stay the same)
+        buf, fill = np.zeros(1), np.zeros(3, dtype=np.int64)
+    else:
+        buf, fill = block.buf, block.fill
+        log_ch[LOG_ON], log_ch[LOG_TRACE] = 1, trace_channel
     h = OpTick(station.st, station.p, station.kmap, station.hist, station.inbox, station.outbox,
                side.o_st, side.o_p, side.targets, side.categories, side.results, side.perc_buf, side.rng,
                side.w_st, side.w_p, arrays.xin, tally.counters, model.cells, model.seq,
                station.st.view(np.int64), recorder.state_index, recorder.words, recorder.inputs, recorder.fill,
-               arrays.trace, float(f_max_n), arrays.ctr, arrays.out)
+               arrays.trace, float(f_max_n), arrays.ctr, arrays.out, buf, buf.view(np.int64), fill, log_ch)
     return h, arrays
 
 
@@ -323,12 +356,15 @@ def warm_up_op_tick(sc) -> float:
     st = OPS.OpStation(pr["op"].copy(), np.asarray(sc.op.k_init_n_per_m, dtype=np.float64))
     side = OperatorSide(sc, np.random.default_rng(0))
     n_cells = int(pr["op"][0]["nu"] * pr["op"][0]["nv"])
-    h, _ = make_op_tick(st, side, LinkTally(), ModelTracker(n_cells), OpRecorder(chunk_rows=4), float(sc.world.device_f_max_n))
+    from mdteleop.net.mcaplog import LogBlock
+
+    h, _ = make_op_tick(st, side, LinkTally(), ModelTracker(n_cells), OpRecorder(chunk_rows=4), float(sc.world.device_f_max_n),
+                        LogBlock(), 1)
     rows = np.zeros((1, M.MSG_LEN))
     rows[0, M.F_TYPE] = M.MSG_TELEMETRY
     frozen = rows.copy()
     frozen.flags.writeable = False
     for k, r in enumerate((rows, frozen, rows[:0])):
-        op_tick(h, r, k * sc.dt_s, 0.0, IN_SIM | IN_RECORD | IN_LOG)
+        op_tick(h, r, k * sc.dt_s, 0.0, IN_SIM | IN_RECORD | IN_LOG, 0)
     set_recorder_chunk(h, np.zeros((4, len(OpRecorder.STATE_FIELDS)), dtype=np.int64), np.zeros((4, OpRecorder.N_IN)))
     return time.perf_counter() - t0

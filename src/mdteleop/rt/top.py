@@ -56,17 +56,19 @@ from mdteleop import __version__
 from mdteleop.config import Scenario
 from mdteleop.core import messages as M
 from mdteleop.net.link import Link, LinkConfig
-from mdteleop.net.mcaplog import McapLogger, RecordChannel
+from mdteleop.net.mcaplog import LogBlock, McapLogger, RecordChannel, write_block
 from mdteleop.net.protocol import key_fingerprint
 from mdteleop.net.udp import UdpEndpoint
 from mdteleop.rt import toptick as TT
 from mdteleop.rt.clock import ClockOffsetEstimator
 from mdteleop.rt.common import (
+    LOG_HANDOFF_TICKS,
     LogWatch,
     LoopDriver,
     Reporter,
     StopSignals,
     log_status,
+    open_block,
     warm_up_stations,
 )
 from mdteleop.rt.loop import LoopStats
@@ -203,12 +205,13 @@ class TopRuntime:
         self._sim_inline = isinstance(self.robot, SimulatedRobot) and all(
             getattr(type(self.robot), m) is getattr(SimulatedRobot, m) for m in ("sense", "actuate", "new_trial", "stale", "station_state"))
         self._sim_world = None
-        self._bind_station()
         self._robot_told = False  # the current staleness was reported (hold or robot_stale event)
         self._robot_note_s = -math.inf
         self._trace: RecordChannel | None = None
         self._ranges: RecordChannel | None = None
         self._log_watch = LogWatch(self.reporter, log)
+        self._block: LogBlock | None = None
+        self._log_ch: tuple[int, int, int] | None = None
         if log is not None:
             self._trace = RecordChannel(log, TOPIC_TOP_TRACE, TOP_TRACE_FIELDS, title="mdteleop.TopTrace",
                                         description="TOP station per tick: status (0 running, 1 hold, 2 safe stop), "
@@ -219,11 +222,17 @@ class TopRuntime:
             self._ranges = RecordChannel(log, TOPIC_TOP_RANGES, ("t_s", *(f"range_{i}_m" for i in range(n_rays))),
                                          title="mdteleop.TopRanges", description="distance-sensor readings [m] of a "
                                          "tick that had any (null: none from that sensor), at most at the log rate")
+            # the tick kernel writes the per-tick entries (rows sent, commands received, trace,
+            # ranges) into the block; the tick hands it to the log every LOG_HANDOFF_TICKS ticks
+            self._block = open_block(log)
+            self._log_ch = (self._block.record(self._trace), self._block.record(self._ranges),
+                            self._block.row_topic(TOPIC_TOP_COMMAND_IN))
+        self._bind_station()
 
     def _bind_station(self) -> None:
         """The tick kernel's handle of the current station (and simulated world)."""
         self._sim_world = self.robot.world if self._sim_inline else None
-        self._tt, self._io, self._trace_row = TT.top_tick_handle(self.station, self._sim_world)
+        self._tt, self._io, self._trace_row = TT.top_tick_handle(self.station, self._sim_world, self._block, self._log_ch)
         self._outbox = self.station.outbox
 
     def _new_station(self, sc: Scenario) -> TOPS.TopStation:
@@ -317,13 +326,15 @@ class TopRuntime:
                     self._on_arm(a, t_s)
         decim = k % self.log_every == 0
         rows = ib.rows
-        arm_ok = True
-        if len(rows):
-            if session_changed:  # rows of the old and the new session may be mixed in this tick
-                c.dropped_at_session_change += len(rows)
-                rows = _NO_ROWS
-            else:
-                arm_ok = self._commands_in(rows, t_s, decim)
+        n_rows = len(rows)
+        if n_rows and session_changed:  # rows of the old and the new session may be mixed in this tick
+            c.dropped_at_session_change += n_rows
+            rows = _NO_ROWS
+            n_rows = 0
+        # an arm flag counts only inside the window an ARM request opened, and only once the clock
+        # offset is known, so the command that re-arms passed the age check (the kernel clears it otherwise)
+        arm_ok = (self._arm_pending is not None and t_s <= self._arm_until_s
+                  and self.station.p[0]["clock_synced"] != 0)
         if t_s >= self._next_clock_s:
             self._next_clock_s = t_s + 0.1
             self._update_clock()
@@ -333,10 +344,11 @@ class TopRuntime:
             robot = self.robot
             if robot.world is not self._sim_world:  # a new trial of the simulated robot
                 self._bind_station()
-            n_out, flags = TT.top_tick_sim(self._tt, rows, True, arm_ok, decim, t_s, k - robot._tick0, time.time())
-            ranges = self._sim_world.ranges
+            n_out, flags = TT.top_tick_sim(self._tt, rows, True, arm_ok, decim, t_s, k - robot._tick0, time.time_ns())
         else:
-            n_out, flags, ranges = self._tick_robot(k, t_s, rows, arm_ok, decim)
+            n_out, flags = self._tick_robot(k, t_s, rows, arm_ok, decim)
+        if n_rows and self._io[TT.IO_OW_N]:  # the commands' one-way clock samples, gathered by the kernel
+            self.clock_est.add_one_way_min(t_s, float(self._io[TT.IO_OW_MIN]), int(self._io[TT.IO_OW_N]))
         if flags & TT.FLAG_FAULT:
             self._sensor_fault(t_s)
         elif self._fault_active:
@@ -363,35 +375,19 @@ class TopRuntime:
                 self.reporter.event("arm_expired", f"re-arm request {self._arm_pending} expired without a valid armed command",
                                     request_id=self._arm_pending)
                 self._arm_used, self._arm_pending = self._arm_pending, None
-        if self.log is not None and (decim or flags & TT.FLAG_MODEL_OUT or t_s >= self._next_state_s):
-            self._log_tick(t_s, n_out, flags, decim, ranges)
+        if self.log is not None:
+            if k & (LOG_HANDOFF_TICKS - 1) == 0 or flags & TT.FLAG_LOG_FULL:
+                write_block(self.log, self._block)
+            if t_s >= self._next_state_s:
+                self._next_state_s = t_s + 0.1
+                self.log.write_json(TOPIC_TOP_STATE, self.snapshot())
+                self._log_watch.check(t_s)
         if self.once and self._session_over and int(self.station.st[0]["status"]) == TOPS.TOP_STOPPED:
             self.reporter.event("exit", "operator session over and robot in safe stop: exiting (--once)")
             return False
         return True
 
-    def _commands_in(self, rows: np.ndarray, t_s: float, decim: bool) -> bool:
-        """The received rows' one-way clock samples and log records (commands of a logged tick,
-        and every command carrying the arm flag); returns whether an arm flag may reach the
-        station (the tick kernel clears it otherwise). Plain Python on the (usually one) row."""
-        arm = False
-        log = self.log
-        add = self.clock_est.add_one_way
-        for r in rows.tolist():
-            if r[M.F_TYPE] != M.MSG_COMMAND:
-                continue  # counted and dropped by the tick kernel
-            add(t_s, r[M.F_T_SEND])
-            flag = r[M.C_ARM] != 0.0
-            arm |= flag
-            if log is not None and (decim or flag):
-                log.write_row(r, topic=TOPIC_TOP_COMMAND_IN)
-        if not arm:
-            return True  # nothing to clear
-        # an arm flag counts only inside the window an ARM request opened, and only once the
-        # clock offset is known, so the command that re-arms passed the age check
-        return bool(self.station.p[0]["clock_synced"] != 0 and self._arm_pending is not None and t_s <= self._arm_until_s)
-
-    def _tick_robot(self, k: int, t_s: float, rows: np.ndarray, arm_ok: bool, decim: bool) -> tuple[int, int, np.ndarray]:
+    def _tick_robot(self, k: int, t_s: float, rows: np.ndarray, arm_ok: bool, decim: bool) -> tuple[int, int]:
         """The tick of a robot back-end other than the simulated one: its readings (unless
         stale) into the tick kernel, the limited force it computed to :meth:`RobotBackend.actuate`."""
         sense = self.robot.sense(k)
@@ -405,7 +401,8 @@ class TopRuntime:
         fr = st._no_frame if sense.frame is None else np.asarray(sense.frame, dtype=np.float64)
         n_out, flags = TT.top_tick_ext(self._tt, rows, take, arm_ok, stale is None, decim, t_s,
                                        float(x[0]), float(x[1]), float(x[2]), float(v[0]), float(v[1]), float(v[2]),
-                                       float(f[0]), float(f[1]), float(f[2]), rg, fr, sense.frame is not None)
+                                       float(f[0]), float(f[1]), float(f[2]), rg, fr, sense.frame is not None,
+                                       time.time_ns() if self.log is not None else 0)
         if self._robot_wants_state:
             s = st.st[0]
             status = int(s["status"])
@@ -415,7 +412,7 @@ class TopRuntime:
             self.robot.station_state(t_s, status, ref, self.counters.sessions)
         io = self._io
         self.robot.actuate((float(io[TT.IO_FX]), float(io[TT.IO_FY]), float(io[TT.IO_FZ])))
-        return n_out, flags, rg
+        return n_out, flags
 
     def _on_change(self, flags: int, t_s: float) -> None:
         """Events of a tick in which the station's contact, stall count or status changed."""
@@ -636,24 +633,6 @@ class TopRuntime:
             c.resumes += 1
             self.reporter.event("resumed", "valid commands again within the hold time: running", t_s=t_s)
 
-    def _log_tick(self, t_s: float, n_out: int, flags: int, decim: bool, ranges: np.ndarray) -> None:
-        """The tick's log records: outgoing rows (all on a logged tick, model updates always), the
-        trace record the tick kernel gathered, the distance readings, and the 10 Hz state."""
-        log = self.log
-        if n_out and (decim or flags & TT.FLAG_MODEL_OUT):
-            for r in self._outbox[:n_out].tolist():
-                typ = r[M.F_TYPE]
-                if decim or typ == M.MSG_STIFFNESS or typ == M.MSG_PLANE:
-                    log.write_row(r)
-        if decim:
-            self._trace.write(self._trace_row.tolist())
-            if flags & TT.FLAG_RANGES and self._ranges is not None:
-                self._ranges.write((t_s, *ranges.tolist()))
-        if t_s >= self._next_state_s:
-            self._next_state_s = t_s + 0.1
-            log.write_json(TOPIC_TOP_STATE, self.snapshot())
-            self._log_watch.check(t_s)
-
     # ---- whole run
 
     def run(self, duration_s: float | None = None, *, realtime: bool = True) -> LoopStats:
@@ -666,10 +645,16 @@ class TopRuntime:
                 took = warm_up_stations(self.sc, op=False, top=True, sensor_geometry=geom)
                 if took > 1.0:
                     self.reporter.line(f"compiled the control code in {took:.1f} s (first run after an install or upgrade)")
-                stats = drv.run(self.tick, duration_s)
+                stats = drv.run(self.tick, duration_s, on_end=self.flush_log)
             finally:
                 self.shutdown()
         return stats
+
+    def flush_log(self) -> None:
+        """Hand the log entries the ticks gathered to the log (at the loop's end; the ticks do it every
+        ``LOG_HANDOFF_TICKS``)."""
+        if self._block is not None and not self.log.closed:
+            write_block(self.log, self._block)
 
     def shutdown(self) -> None:
         """Stop the robot, say BYE to the OP, record the final counters (idempotent)."""
@@ -681,6 +666,7 @@ class TopRuntime:
         finally:
             self.link.close("top shutting down")
             if self.log is not None and not self.log.closed:
+                self.flush_log()
                 self.log.write_metrics({k: v for k, v in self.snapshot().items() if not isinstance(v, str)})
 
     def close(self) -> None:

@@ -31,7 +31,7 @@ from numba import njit, types
 from numba.experimental import structref
 
 from mdteleop.core import messages as M
-from mdteleop.rt.common import keep_finite_rows, limit_force
+from mdteleop.rt.common import keep_finite_rows, limit_force, log_entry, log_row
 from mdteleop.sim import world as W
 from mdteleop.stations import top as TOPS
 
@@ -42,7 +42,9 @@ IO_UNEXPECTED = 4  # received rows of a type other than COMMAND (dropped)
 IO_ARM_IGNORED = 5  # arm flags cleared while in safe stop (no ARM window open)
 IO_NON_FINITE = 6  # outgoing rows dropped because they held NaN/Inf
 IO_INBOX_DROPPED = 7  # command rows beyond the inbox capacity
-IO_LEN = 8
+IO_OW_MIN = 8  # smallest finite t_s - t_send [s] of this tick's commands (the clock's one-way sample), if IO_OW_N
+IO_OW_N = 9  # number of commands with a finite t_s - t_send this tick
+IO_LEN = 10
 
 # ---- the returned flags (bits): nothing set in the usual tick
 FLAG_FAULT = 1  # a non-finite slave position, velocity or force reading: zero force, safe stop
@@ -52,6 +54,11 @@ FLAG_STALL = 8  # the station counted a stall of this process's loop
 FLAG_MODEL_OUT = 16  # a stiffness or plane update is among the outgoing rows (always logged)
 FLAG_RANGES = 32  # logged tick: some distance sensor has a finite reading
 FLAG_COUNTS = 64  # io holds nonzero counts (unexpected rows, arm flags ignored, rows dropped)
+FLAG_LOG_FULL = 128  # the log block is more than half full: hand it to the logger now
+
+# the log block's channels (``log_ch``): logging on (0/1), then the block channels of the records
+LOG_ON, LOG_TRACE, LOG_RANGES, LOG_COMMAND_IN = range(4)
+LOG_CH_LEN = 4
 
 # the /top/trace record (rt.top.TOP_TRACE_FIELDS) as the kernel fills it
 TRACE_LEN = 28
@@ -68,14 +75,16 @@ class TopTick(structref.StructRefProxy):
     copies) and the runtime's ``io`` [IO_LEN] and ``trace`` [TRACE_LEN] arrays, as one
     argument of compiled code."""
 
-    def __new__(cls, st, p, cells, rls, fitbuf, geom, inbox, outbox, no_ranges, no_frame, io, trace):
+    def __new__(cls, st, p, cells, rls, fitbuf, geom, inbox, outbox, no_ranges, no_frame, io, trace,
+                log_buf, log_ibuf, log_fill, log_ch):
         return structref.StructRefProxy.__new__(cls, st, p, cells, rls, fitbuf, geom, inbox, outbox, no_ranges,
-                                                no_frame, io, trace)
+                                                no_frame, io, trace, log_buf, log_ibuf, log_fill, log_ch)
 
 
 # (not "st": numba's generated constructor names its struct variable so)
 structref.define_proxy(TopTick, TopTickType, ["state", "params", "cells", "rls", "fitbuf", "geom", "inbox", "outbox",
-                                              "no_ranges", "no_frame", "io", "trace"])
+                                              "no_ranges", "no_frame", "io", "trace", "log_buf", "log_ibuf",
+                                              "log_fill", "log_ch"])
 
 
 @structref.register
@@ -90,23 +99,36 @@ class TopSimTick(structref.StructRefProxy):
     station and the simulated world as one argument of compiled code."""
 
     def __new__(cls, st, p, cells, rls, fitbuf, geom, inbox, outbox, no_ranges, no_frame, io, trace,
-                w_st, w_p, w_geom, rng, ranges, cam_q, frame, env_k):
+                log_buf, log_ibuf, log_fill, log_ch, w_st, w_p, w_geom, rng, ranges, cam_q, frame, env_k):
         return structref.StructRefProxy.__new__(cls, st, p, cells, rls, fitbuf, geom, inbox, outbox, no_ranges,
-                                                no_frame, io, trace, w_st, w_p, w_geom, rng, ranges, cam_q, frame, env_k)
+                                                no_frame, io, trace, log_buf, log_ibuf, log_fill, log_ch,
+                                                w_st, w_p, w_geom, rng, ranges, cam_q, frame, env_k)
 
 
 structref.define_proxy(TopSimTick, TopSimTickType, ["state", "params", "cells", "rls", "fitbuf", "geom", "inbox",
-                                                    "outbox", "no_ranges", "no_frame", "io", "trace", "w_st", "w_p",
+                                                    "outbox", "no_ranges", "no_frame", "io", "trace", "log_buf",
+                                                    "log_ibuf", "log_fill", "log_ch", "w_st", "w_p",
                                                     "w_geom", "rng", "ranges", "cam_q", "frame", "env_k"])
 
 
-def top_tick_handle(station: TOPS.TopStation, world=None) -> tuple[TopTick | TopSimTick, np.ndarray, np.ndarray]:
+def top_tick_handle(station: TOPS.TopStation, world=None, block=None,
+                    channels: tuple[int, int, int] | None = None) -> tuple[TopTick | TopSimTick, np.ndarray, np.ndarray]:
     """(handle, io, trace) for ``station`` and, for :func:`top_tick_sim`, the simulated
-    ``world`` (a ``sim.sides.RemoteWorld``): the handle shares their arrays."""
+    ``world`` (a ``sim.sides.RemoteWorld``): the handle shares their arrays. ``block`` a
+    ``net.mcaplog.LogBlock`` the tick writes its log entries into, ``channels`` its block
+    channels of the trace record, the distance readings and the received commands (None: no log)."""
     io = np.zeros(IO_LEN)
     trace = np.zeros(TRACE_LEN)
+    log_ch = np.zeros(LOG_CH_LEN, dtype=np.int64)
+    if block is None:  # a block that is never written (the field types stay the same)
+        buf, fill = np.zeros(1), np.zeros(3, dtype=np.int64)
+        ibuf = buf.view(np.int64)
+    else:
+        buf, ibuf, fill = block.buf, block.ibuf, block.fill
+        log_ch[LOG_ON] = 1
+        log_ch[LOG_TRACE], log_ch[LOG_RANGES], log_ch[LOG_COMMAND_IN] = channels
     arrays = (station.st, station.p, station.cells, station.rls, station.fitbuf, station.sensor_geom,
-              station.inbox, station.outbox, station._no_ranges, station._no_frame, io, trace)
+              station.inbox, station.outbox, station._no_ranges, station._no_frame, io, trace, buf, ibuf, fill, log_ch)
     if world is None:
         return TopTick(*arrays), io, trace
     return TopSimTick(*arrays, world.w_st, world.w_p, world.geom, world.rng, world.ranges, world.cam_q, world.frame,
@@ -114,23 +136,41 @@ def top_tick_handle(station: TOPS.TopStation, world=None) -> tuple[TopTick | Top
 
 
 @njit(cache=True, error_model="numpy", inline="always")
-def _take_commands(inbox: np.ndarray, rows: np.ndarray, take: bool, arm_ok: bool, stopped: bool, io: np.ndarray) -> int:
-    """Copy the COMMAND rows of ``rows`` into ``inbox`` (when ``take``); returns how many.
+def _take_commands(h, rows: np.ndarray, take: bool, arm_ok: bool, stopped: bool, decim: bool, t_s: float,
+                   t_ns: int) -> int:
+    """Copy the COMMAND rows of ``rows`` into the inbox (when ``take``); returns how many.
 
     Other types are counted and dropped; an arm flag outside an ARM window (``arm_ok``
     False) is cleared, and counted when it would have re-armed a stopped station. The
-    inbox is bounded: rows beyond it are counted (later commands supersede earlier ones)."""
+    inbox is bounded: rows beyond it are counted (later commands supersede earlier ones).
+    Every command is a one-way sample of the clock offset (``t_s - t_send`` [s], the smallest
+    finite one and their number in ``io``, for ``rt.clock.ClockOffsetEstimator``); with the
+    log on, a command of a logged tick (``decim``) or one with the arm flag is logged as received."""
+    inbox = h.inbox
+    io = h.io
+    log_ch = h.log_ch
+    logging = log_ch[LOG_ON] != 0
     n = 0
     unexpected = 0
     ignored = 0
     dropped = 0
+    ow_n = 0
+    ow_min = math.inf
     cap = inbox.shape[0]
     for i in range(rows.shape[0]):
         r = rows[i]
         if r[M.F_TYPE] != M.MSG_COMMAND:
             unexpected += 1
             continue
-        clear = r[M.C_ARM] != 0.0 and not arm_ok
+        diff = t_s - r[M.F_T_SEND]
+        if math.isfinite(diff):
+            ow_n += 1
+            if diff < ow_min:
+                ow_min = diff
+        armed = r[M.C_ARM] != 0.0
+        if logging and (decim or armed):
+            log_row(h.log_buf, h.log_ibuf, h.log_fill, log_ch[LOG_COMMAND_IN], t_ns, r)
+        clear = armed and not arm_ok
         if clear and stopped:
             ignored += 1
         if not take:
@@ -147,6 +187,8 @@ def _take_commands(inbox: np.ndarray, rows: np.ndarray, take: bool, arm_ok: bool
     io[IO_UNEXPECTED] = unexpected
     io[IO_ARM_IGNORED] = ignored
     io[IO_INBOX_DROPPED] = dropped
+    io[IO_OW_N] = ow_n
+    io[IO_OW_MIN] = ow_min
     return n
 
 
@@ -154,9 +196,10 @@ def _take_commands(inbox: np.ndarray, rows: np.ndarray, take: bool, arm_ok: bool
 def _station_part(h, rows: np.ndarray, take: bool, arm_ok: bool, check_fault: bool, decim: bool,
                   xsx: float, xsy: float, xsz: float, vsx: float, vsy: float, vsz: float,
                   fmx: float, fmy: float, fmz: float, ranges: np.ndarray, frame: np.ndarray, ready: bool,
-                  t_s: float) -> tuple[int, int]:
-    """Inbox, ``top_step``, fault stop, force limit, outgoing finite check and the trace record
-    of one tick at ``t_s`` [s]; returns (outgoing rows in ``h.outbox``, FLAG_* bits)."""
+                  t_s: float, t_ns: int) -> tuple[int, int]:
+    """Inbox, ``top_step``, fault stop, force limit, outgoing finite check, the trace record
+    and the log entries of one tick at ``t_s`` [s] (log time ``t_ns`` [ns]); returns
+    (outgoing rows in ``h.outbox``, FLAG_* bits)."""
     st = h.state
     s = st[0]
     q = h.params[0]
@@ -164,7 +207,7 @@ def _station_part(h, rows: np.ndarray, take: bool, arm_ok: bool, check_fault: bo
     prev = s.status
     stalls = s.n_stalls
     contact = s.in_contact
-    n_in = _take_commands(h.inbox, rows, take, arm_ok, prev == TOPS.TOP_STOPPED, io)
+    n_in = _take_commands(h, rows, take, arm_ok, prev == TOPS.TOP_STOPPED, decim, t_s, t_ns)
     fault = check_fault and not (math.isfinite(xsx) and math.isfinite(xsy) and math.isfinite(xsz)
                                  and math.isfinite(vsx) and math.isfinite(vsy) and math.isfinite(vsz)
                                  and math.isfinite(fmx) and math.isfinite(fmy) and math.isfinite(fmz))
@@ -185,11 +228,15 @@ def _station_part(h, rows: np.ndarray, take: bool, arm_ok: bool, check_fault: bo
     # the wire protocol refuses NaN/Inf: such rows are dropped (order kept), never sent
     out = h.outbox
     kept = keep_finite_rows(out, n_out)
+    logging = h.log_ch[LOG_ON] != 0
     model = False
     for i in range(kept):
         typ = out[i, M.F_TYPE]
-        if typ == M.MSG_STIFFNESS or typ == M.MSG_PLANE:
+        is_model = typ == M.MSG_STIFFNESS or typ == M.MSG_PLANE
+        if is_model:
             model = True
+        if logging and (decim or is_model):  # every row of a logged tick, model updates always
+            log_row(h.log_buf, h.log_ibuf, h.log_fill, 0, t_ns, out[i])
     io[IO_NON_FINITE] = n_out - kept
 
     flags = 0
@@ -222,25 +269,41 @@ def _station_part(h, rows: np.ndarray, take: bool, arm_ok: bool, check_fault: bo
             if math.isfinite(ranges[i]):
                 flags |= FLAG_RANGES
                 break
+        if logging:
+            buf = h.log_buf
+            j = log_entry(buf, h.log_ibuf, h.log_fill, h.log_ch[LOG_TRACE], t_ns, TRACE_LEN)
+            if j >= 0:
+                for i in range(TRACE_LEN):
+                    buf[j + i] = tr[i]
+            if flags & FLAG_RANGES:  # (t_s, one reading per sensor, NaN: none from it)
+                j = log_entry(buf, h.log_ibuf, h.log_fill, h.log_ch[LOG_RANGES], t_ns, ranges.shape[0] + 1)
+                if j >= 0:
+                    buf[j] = t_s
+                    for i in range(ranges.shape[0]):
+                        buf[j + 1 + i] = ranges[i]
+    if h.log_fill[0] * 2 > h.log_buf.shape[0]:
+        flags |= FLAG_LOG_FULL
     return kept, flags
 
 
 @njit(cache=True, error_model="numpy")
 def top_tick_sim(h, rows: np.ndarray, take: bool, arm_ok: bool, decim: bool, t_s: float, tick: int,
-                 wall_s: float) -> tuple[int, int]:
+                 t_ns: int) -> tuple[int, int]:
     """One TOP tick of station and simulated world ``h`` (:class:`TopSimTick`) at station time ``t_s`` [s].
 
-    ``tick`` the world's tick (counted from its trial's start), ``wall_s`` this host's wall
-    clock [s] (a frame's capture time on it, for the console's display latency); ``rows`` the
-    received rows, used when ``take``; ``arm_ok`` an ARM window is open; ``decim`` a logged
-    tick. Sensors, station and slave integration, in the simulator's order."""
+    ``tick`` the world's tick (counted from its trial's start), ``t_ns`` this host's wall
+    clock [ns] (a frame's capture time on it, for the console's display latency, and the log
+    time of the tick's log entries); ``rows`` the received rows, used when ``take``; ``arm_ok``
+    an ARM window is open; ``decim`` a logged tick. Sensors, station and slave integration, in
+    the simulator's order."""
+    wall_s = t_ns * 1e-9
     s = h.w_st[0]
     q = h.w_p[0]
     fmx, fmy, fmz, ready = W.sense_all(s, q, h.w_geom, h.rng, tick, h.ranges, h.cam_q, h.frame)
     if ready:  # captured tick * dt - t_capture ago (the camera's latency; rt.robots.SimulatedRobot.sense)
         h.frame[M.V_T_WALL] = wall_s - (tick * q.dt_s - h.frame[M.V_T_CAPTURE])
     n_out, flags = _station_part(h, rows, take, arm_ok, True, decim, s.xs_x, s.xs_y, s.xs_z, s.vs_x, s.vs_y, s.vs_z,
-                                 fmx, fmy, fmz, h.ranges, h.frame, ready, t_s)
+                                 fmx, fmy, fmz, h.ranges, h.frame, ready, t_s, t_ns)
     io = h.io
     W.slave_integrate(s, q, h.env_k, io[IO_FX], io[IO_FY], io[IO_FZ])
     return n_out, flags
@@ -249,12 +312,14 @@ def top_tick_sim(h, rows: np.ndarray, take: bool, arm_ok: bool, decim: bool, t_s
 @njit(cache=True, error_model="numpy")
 def top_tick_ext(h, rows: np.ndarray, take: bool, arm_ok: bool, check_fault: bool, decim: bool, t_s: float,
                  xsx: float, xsy: float, xsz: float, vsx: float, vsy: float, vsz: float,
-                 fmx: float, fmy: float, fmz: float, ranges: np.ndarray, frame: np.ndarray, ready: bool) -> tuple[int, int]:
+                 fmx: float, fmy: float, fmz: float, ranges: np.ndarray, frame: np.ndarray, ready: bool,
+                 t_ns: int) -> tuple[int, int]:
     """One TOP tick with readings of another robot back-end (x_s [m], v_s [m/s], F_meas [N],
     ``ranges`` [m] one per sensor, ``frame`` when ``ready``); ``check_fault`` the readings are
-    fresh (a stale robot is handled by the runtime). The force to apply is in ``h.io``."""
+    fresh (a stale robot is handled by the runtime); ``t_ns`` the log time [ns]. The force to
+    apply is in ``h.io``."""
     return _station_part(h, rows, take, arm_ok, check_fault, decim, xsx, xsy, xsz, vsx, vsy, vsz, fmx, fmy, fmz,
-                         ranges, frame, ready, t_s)
+                         ranges, frame, ready, t_s, t_ns)
 
 
 def warm_up(sc, sensor_geometry=None) -> None:
@@ -270,10 +335,12 @@ def warm_up(sc, sensor_geometry=None) -> None:
     station = TOPS.TopStation(R.build_params(sc)["top"].copy(), world.geom if sensor_geometry is None else sensor_geometry)
     rows = np.zeros((1, M.MSG_LEN))
     rows[0, M.F_TYPE] = M.MSG_COMMAND
-    h, _, _ = top_tick_handle(station, world if sensor_geometry is None else None)
+    from mdteleop.net.mcaplog import LogBlock
+
+    h, _, _ = top_tick_handle(station, world if sensor_geometry is None else None, LogBlock(), (1, 2, 3))
     for k in range(2):
         if sensor_geometry is None:
-            top_tick_sim(h, rows, True, True, k == 0, k * sc.dt_s, k, 0.0)
+            top_tick_sim(h, rows, True, True, k == 0, k * sc.dt_s, k, 0)
         else:
             top_tick_ext(h, rows, True, True, True, k == 0, k * sc.dt_s, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0,
-                         station._no_ranges, station._no_frame, False)
+                         station._no_ranges, station._no_frame, False, 0)

@@ -68,6 +68,26 @@ def test_full_queue_drops_counts_and_keeps_the_order_of_what_it_keeps(tmp_path):
     assert np.all(np.diff(seq) > 0) and seq[0] == 1  # in order; the dropped ones are a gap at the end of a burst
 
 
+def test_the_end_of_run_records_survive_a_full_queue(tmp_path):
+    log = M.ProcessLogger(tmp_path / "e.mcap", station="top", max_backlog_bytes=M.LOG_QUEUE_MIN_BYTES)
+    os.kill(log._proc.pid, signal.SIGSTOP)  # the writer starved during the run: the queue fills up
+    try:
+        for r in _rows(60000):
+            log.write_row(r)
+        assert log.dropped > 0
+        dropped = log.dropped
+        log.write_event("late", "an event when the queue is full")  # dropped, like any message
+        log.write_stats({"ticks": 123, "missed": 4})
+        log.write_metrics({"rt_ticks": 123})
+        assert log.dropped == dropped + 1  # the statistics and the metrics used the reserve
+    finally:
+        os.kill(log._proc.pid, signal.SIGCONT)
+    log.close()
+    back = M.read_mcap(tmp_path / "e.mcap", [M.TOPIC_RT_STATS, M.TOPIC_METRICS, M.TOPIC_EVENTS])
+    assert back[M.TOPIC_RT_STATS][-1]["ticks"] == 123 and back[M.TOPIC_METRICS][-1]["rt_ticks"] == 123
+    assert M.TOPIC_EVENTS not in back
+
+
 def test_killed_writer_ends_in_a_defined_state(tmp_path):
     log = M.ProcessLogger(tmp_path / "k.mcap", station="op")
     for r in _rows(100):

@@ -85,6 +85,8 @@ def main(argv: list[str] | None = None) -> int:
                 dests = blocks.get(block_head.unpack_from(body, 1)[0], ())
                 payload = np.frombuffer(body, dtype=np.float64, offset=1 + block_head.size)
                 for ch, t, vals in L._block_items(payload):
+                    if ch >= len(dests):
+                        continue  # cannot happen: the parent sends a block only after its channels
                     kind, x = dests[ch]
                     if kind == "row":
                         write_row(vals, t, x)

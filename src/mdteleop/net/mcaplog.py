@@ -735,6 +735,10 @@ RECORD_HEAD = struct.Struct("<IBHq")
 LOG_QUEUE_DEFAULT_BYTES = 16 << 20  # the default bound of a ProcessLogger's queue [bytes]
 LOG_QUEUE_MIN_BYTES = 1 << 20  # [bytes]
 LOG_QUEUE_MAX_BYTES = 1 << 30  # the largest queue a ProcessLogger accepts [bytes]
+LOG_RESERVE_BYTES = 1 << 18  # [bytes] beyond a ProcessLogger's queue bound, for its end-of-run records only
+TOPIC_TRIAL_RESULT = "/metrics/trial"  # the OP's whole result (rt.common.TOPIC_TRIAL)
+# written once, at the end of a run, and what a run is judged by: they use the reserve
+END_OF_RUN_TOPICS = frozenset({TOPIC_RT_STATS, TOPIC_METRICS, TOPIC_TRIAL_RESULT})
 
 
 class ProcessLogger(McapLogger):
@@ -758,7 +762,10 @@ class ProcessLogger(McapLogger):
     MiB, :data:`LOG_QUEUE_MIN_BYTES` .. :data:`LOG_QUEUE_MAX_BYTES`) that the pipe has not
     taken yet; a message that does not fit is dropped and counted in :attr:`dropped`
     (messages are written in order; a dropped one leaves a gap in its topic's sequence
-    numbers). When the writer process ends (killed, crashed, disk error) the logger goes to
+    numbers). The end-of-run records (:data:`END_OF_RUN_TOPICS`: loop statistics, metrics,
+    the trial's result) may use :data:`LOG_RESERVE_BYTES` beyond the bound, so a writer that
+    fell behind during the run still gets them, and :meth:`close` (after the loop) waits for
+    the writer to take everything queued. When the writer process ends (killed, crashed, disk error) the logger goes to
     a defined state: :attr:`pipe_error` says why, every later message is dropped and
     counted (what the pipe and the queue held at that moment is lost with it), the loop goes
     on. :meth:`status` reports all of it for the run's result.
@@ -834,9 +841,12 @@ class ProcessLogger(McapLogger):
 
     # ---- the queue (caller holds the lock)
 
-    def _enqueue(self, frame: bytes) -> bool:
-        """Append one frame (its length prefix included); False (counted) when it does not fit or the writer ended."""
-        if self.pipe_error is not None or len(self._buf) + len(frame) > self._max_backlog:
+    def _enqueue(self, frame: bytes, reserve: bool = False) -> bool:
+        """Append one frame (its length prefix included); False (counted) when it does not fit or the
+        writer ended. ``reserve``: an end-of-run record, which may use :data:`LOG_RESERVE_BYTES` beyond
+        the bound (a writer that fell behind still gets the run's statistics and metrics)."""
+        bound = self._max_backlog + (LOG_RESERVE_BYTES if reserve else 0)
+        if self.pipe_error is not None or len(self._buf) + len(frame) > bound:
             self.dropped += 1
             return False
         self._buf += frame
@@ -844,9 +854,9 @@ class ProcessLogger(McapLogger):
             self.queue_max_bytes = len(self._buf)
         return True
 
-    def _send(self, obj: tuple) -> bool:
+    def _send(self, obj: tuple, reserve: bool = False) -> bool:
         data = self._pickle.dumps(obj, protocol=5)
-        return self._enqueue(FRAME.pack(len(data) + 1) + bytes((OP_PICKLE,)) + data)
+        return self._enqueue(FRAME.pack(len(data) + 1) + bytes((OP_PICKLE,)) + data, reserve)
 
     def _push(self, force: bool = False) -> None:
         if not self._buf:
@@ -885,7 +895,7 @@ class ProcessLogger(McapLogger):
         self._next_id += 1
         self._channels[topic] = ch
         self._seq[topic] = 0
-        self._send(("schema", ch, topic, schema, schema_name))
+        self._send(("schema", ch, topic, schema, schema_name), True)  # rare and small: never lost to a full queue
         return ch
 
     def register_record(self, topic: str, schema: dict, fields: tuple[str, ...], fmt: str) -> int:
@@ -893,7 +903,7 @@ class ProcessLogger(McapLogger):
             ch = self._register(topic, schema)
             if ch not in self._record_frames:
                 self._record_frames[ch] = struct.Struct(f"<IBHq{len(fields)}d")
-                self._send(("record", ch, tuple(fields), fmt))
+                self._send(("record", ch, tuple(fields), fmt), True)
             return ch
 
     # ---- writing (raw numbers; the writer process encodes)
@@ -949,15 +959,20 @@ class ProcessLogger(McapLogger):
             if n:
                 bid = id(block)
                 known = self._blocks.get(bid, (block, 0))[1]
+                ok = True
                 if known < len(block.channels):  # destinations new since the last hand-off: tell the writer
-                    self._send(("block", bid & 0xFFFFFFFF, known, [self._block_dest(c) for c in block.channels[known:]]))
-                    self._blocks[bid] = (block, len(block.channels))
+                    dests = [self._block_dest(c) for c in block.channels[known:]]
+                    ok = self._send(("block", bid & 0xFFFFFFFF, known, dests), True)
+                    if ok:
+                        self._blocks[bid] = (block, len(block.channels))
+                    else:
+                        self.dropped -= 1  # not a message: the block's entries are counted below
                 used = int(fill[FILL_USED])
                 body = block.buf[:used].tobytes()
-                if self._enqueue(BLOCK_FRAME.pack(BLOCK_FRAME.size - 4 + len(body), OP_BLOCK, bid & 0xFFFFFFFF) + body):
+                if ok and self._enqueue(BLOCK_FRAME.pack(BLOCK_FRAME.size - 4 + len(body), OP_BLOCK, bid & 0xFFFFFFFF) + body):
                     self.messages += n
                 else:
-                    self.dropped += n - 1  # _enqueue counted one
+                    self.dropped += n - (1 if ok else 0)  # _enqueue counted one
                 self._push()
             fill[:] = 0
 
@@ -979,7 +994,8 @@ class ProcessLogger(McapLogger):
             if self._closed:
                 raise ValueError(f"log file {self.path} is closed")
             self._register(topic, DEFAULT_SCHEMAS.get(topic, GENERIC_SCHEMA))
-            if self._send(("json", topic, obj, t, t if publish_time_ns is None else int(publish_time_ns))):
+            if self._send(("json", topic, obj, t, t if publish_time_ns is None else int(publish_time_ns)),
+                          topic in END_OF_RUN_TOPICS):
                 self.messages += 1
             self._push()
 

@@ -145,6 +145,17 @@ FIELDS = (
 )
 structref.define_proxy(OpTick, OpTickType, list(FIELDS))
 
+
+# numba compiles a structref's constructor (StructRefProxy.__new__) at its first call in every
+# process (0.2-0.6 s) and does not cache it; built inside a cached function it loads from the cache
+@njit(cache=True)
+def _new_op_tick(op_st, op_p, kmap, hist, inbox, outbox, o_st, o_p, targets, categories, results, perc_buf, rng, w_st,
+                 w_p, xin, tally, cells, cell_seq, state_words, rec_idx, rec_words, rec_inputs, rec_fill, trace, f_max, ctr,
+                 out, log_buf, log_ibuf, log_fill, log_ch):
+    return OpTick(op_st, op_p, kmap, hist, inbox, outbox, o_st, o_p, targets, categories, results, perc_buf, rng, w_st,
+                  w_p, xin, tally, cells, cell_seq, state_words, rec_idx, rec_words, rec_inputs, rec_fill, trace, f_max, ctr,
+                  out, log_buf, log_ibuf, log_fill, log_ch)
+
 # flags of the tick (argument)
 IN_SIM = 1  # the simulated device: read it and step the simulated operator in the call
 IN_MAY_START = 2  # arming and no re-arm pending: the trial starts when the TOP reports running
@@ -334,11 +345,11 @@ def make_op_tick(station, side, tally, model, recorder, f_max_n: float, block=No
     else:
         buf, fill = block.buf, block.fill
         log_ch[LOG_ON], log_ch[LOG_TRACE] = 1, trace_channel
-    h = OpTick(station.st, station.p, station.kmap, station.hist, station.inbox, station.outbox,
-               side.o_st, side.o_p, side.targets, side.categories, side.results, side.perc_buf, side.rng,
-               side.w_st, side.w_p, arrays.xin, tally.counters, model.cells, model.seq,
-               station.st.view(np.int64), recorder.state_index, recorder.words, recorder.inputs, recorder.fill,
-               arrays.trace, float(f_max_n), arrays.ctr, arrays.out, buf, buf.view(np.int64), fill, log_ch)
+    h = _new_op_tick(station.st, station.p, station.kmap, station.hist, station.inbox, station.outbox,
+                     side.o_st, side.o_p, side.targets, side.categories, side.results, side.perc_buf, side.rng,
+                     side.w_st, side.w_p, arrays.xin, tally.counters, model.cells, model.seq,
+                     station.st.view(np.int64), recorder.state_index, recorder.words, recorder.inputs, recorder.fill,
+                     arrays.trace, float(f_max_n), arrays.ctr, arrays.out, buf, buf.view(np.int64), fill, log_ch)
     return h, arrays
 
 

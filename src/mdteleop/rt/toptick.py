@@ -111,6 +111,22 @@ structref.define_proxy(TopSimTick, TopSimTickType, ["state", "params", "cells", 
                                                     "w_geom", "rng", "ranges", "cam_q", "frame", "env_k"])
 
 
+# numba compiles a structref's constructor (StructRefProxy.__new__) at its first call in every
+# process (0.2-0.6 s) and does not cache it; built inside a cached function it loads from the cache
+@njit(cache=True)
+def _new_top_tick(st, p, cells, rls, fitbuf, geom, inbox, outbox, no_ranges, no_frame, io, trace, log_buf, log_ibuf,
+                  log_fill, log_ch):
+    return TopTick(st, p, cells, rls, fitbuf, geom, inbox, outbox, no_ranges, no_frame, io, trace, log_buf, log_ibuf,
+                   log_fill, log_ch)
+
+
+@njit(cache=True)
+def _new_top_sim_tick(st, p, cells, rls, fitbuf, geom, inbox, outbox, no_ranges, no_frame, io, trace, log_buf,
+                      log_ibuf, log_fill, log_ch, w_st, w_p, w_geom, rng, ranges, cam_q, frame, env_k):
+    return TopSimTick(st, p, cells, rls, fitbuf, geom, inbox, outbox, no_ranges, no_frame, io, trace, log_buf, log_ibuf,
+                      log_fill, log_ch, w_st, w_p, w_geom, rng, ranges, cam_q, frame, env_k)
+
+
 def top_tick_handle(station: TOPS.TopStation, world=None, block=None,
                     channels: tuple[int, int, int] | None = None) -> tuple[TopTick | TopSimTick, np.ndarray, np.ndarray]:
     """(handle, io, trace) for ``station`` and, for :func:`top_tick_sim`, the simulated
@@ -130,9 +146,9 @@ def top_tick_handle(station: TOPS.TopStation, world=None, block=None,
     arrays = (station.st, station.p, station.cells, station.rls, station.fitbuf, station.sensor_geom,
               station.inbox, station.outbox, station._no_ranges, station._no_frame, io, trace, buf, ibuf, fill, log_ch)
     if world is None:
-        return TopTick(*arrays), io, trace
-    return TopSimTick(*arrays, world.w_st, world.w_p, world.geom, world.rng, world.ranges, world.cam_q, world.frame,
-                      world.env_k), io, trace
+        return _new_top_tick(*arrays), io, trace
+    return _new_top_sim_tick(*arrays, world.w_st, world.w_p, world.geom, world.rng, world.ranges, world.cam_q, world.frame,
+                             world.env_k), io, trace
 
 
 @njit(cache=True, error_model="numpy", inline="always")
@@ -326,8 +342,8 @@ def warm_up(sc, sensor_geometry=None) -> None:
     """Compile (or load from numba's disk cache) the tick kernel a TOP runtime uses, on scratch
     copies of a station (and simulated world) for scenario ``sc`` (``rt.common.warm_up_stations``):
     :func:`top_tick_sim` for the simulated robot (``sensor_geometry`` None), else
-    :func:`top_tick_ext` for a robot with these distance-sensor rays. Building a handle type's
-    constructor the first time in a process takes ~0.2-0.4 s (numba does not cache it)."""
+    :func:`top_tick_ext` for a robot with these distance-sensor rays, and the handle's constructor
+    (compiled in a cached function: numba does not cache a structref's own constructor)."""
     from mdteleop.sim import runner as R
     from mdteleop.sim.sides import RemoteWorld
 

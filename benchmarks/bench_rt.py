@@ -28,7 +28,7 @@ took during the run (sampled from ``/proc`` on Linux) and their scheduling polic
 stations SCHED_FIFO 50, the relay 40, when granted: root or ``CAP_SYS_NICE``/``ulimit -r``).
 
     python benchmarks/bench_rt.py [--seconds 3] [--realtime] [--disable-gc] [--log-rate 1000]
-                                  [--only TEXT] [--rates 1000,4000]
+                                  [--only TEXT] [--rates 1000,4000] [--split]
     python benchmarks/bench_rt.py --processes 60 [--rate 4000] [--pin] [--rt-runtime US]
 
 ``--realtime`` asks for SCHED_FIFO (needs CAP_SYS_NICE / an rtprio limit); figures from a
@@ -125,6 +125,7 @@ class _Logged:
     top/op --log``); each runtime's tick is timed on its own (the per-process cost)."""
 
     log_rate_hz = 1000.0
+    split = False  # --split: also time each runtime's link calls (service + send_rows), to give the non-link part
 
     def __init__(self, sc) -> None:
         from mdteleop.net.mcaplog import ProcessLogger
@@ -148,6 +149,26 @@ class _Logged:
         self.k0 = 300
         self.rate_hz = sc.rate_hz
         self.cost_ns = {"OP": [], "TOP": []}
+        self.link_ns = {"OP": [0], "TOP": [0]}  # link time of the current tick [ns] (with --split)
+        self.link_cost_ns: dict[str, list[int]] = {"OP": [], "TOP": []}
+        if self.split:
+            for name, rt in (("OP", self.op), ("TOP", self.top)):
+                self._time_link(rt.link, self.link_ns[name])
+
+    @staticmethod
+    def _time_link(link, acc: list) -> None:
+        """Wrap the link's per-tick calls with a timer adding to acc[0] [ns] (costs ~0.3 us per call)."""
+        clock = time.perf_counter_ns
+        for name in ("service", "send_rows"):
+            f = getattr(link, name)
+
+            def timed(*a, f=f):
+                t = clock()
+                r = f(*a)
+                acc[0] += clock() - t
+                return r
+
+            setattr(link, name, timed)
 
     def __call__(self, t_s: float, k: int) -> bool:
         clock, cpu = time.perf_counter_ns, time.thread_time_ns
@@ -159,6 +180,10 @@ class _Logged:
         c, cc = clock(), cpu()
         self.cost_ns["TOP"].append((b - a, cb - ca))
         self.cost_ns["OP"].append((c - b, cc - cb))
+        if self.split:
+            for name, acc in self.link_ns.items():
+                self.link_cost_ns[name].append(acc[0])
+                acc[0] = 0
         return keep
 
     def report(self) -> None:
@@ -170,6 +195,11 @@ class _Logged:
                 w, u = a[:, 0], a[:, 1]
                 print(f"  {name:3s} tick cost [us]  wall p50 {np.percentile(w, 50):8.2f}  p99 {np.percentile(w, 99):8.2f}  "
                       f"max {w.max():9.1f};  CPU p50 {np.percentile(u, 50):8.2f}  p99 {np.percentile(u, 99):8.2f}")
+                if self.link_cost_ns[name]:  # the same ticks: link (service + send_rows) and the rest
+                    lk = np.asarray(self.link_cost_ns[name][20:], dtype=np.float64) * 1e-3
+                    rest = w - lk
+                    print(f"      of which link p50 {np.percentile(lk, 50):8.2f} mean {lk.mean():8.2f};  non-link "
+                          f"p50 {np.percentile(rest, 50):8.2f} mean {rest.mean():8.2f}  p99 {np.percentile(rest, 99):8.2f}")
         for lg in self.logs:
             lg.close()
         print(f"  log messages: TOP {self.logs[0].messages}, OP {self.logs[1].messages}; dropped "
@@ -470,6 +500,8 @@ def main() -> None:
                     help="--processes: set /proc/sys/kernel/sched_rt_runtime_us to US (-1: no real-time "
                          "throttling) for the run and restore it afterwards (root)")
     ap.add_argument("--only", default=None, help="run only the loop cases whose name contains this text")
+    ap.add_argument("--split", action="store_true", help="logged case: also time the link calls of each tick and "
+                    "print the link and non-link parts (the timers add ~0.6 us per tick)")
     ap.add_argument("--rates", default="1000,4000", help="loop cases' rates, comma-separated, each 1000 or 4000 [Hz]")
     a = ap.parse_args()
     if a.rt_runtime is not None:
@@ -490,6 +522,7 @@ def main() -> None:
     if bad:
         ap.error(f"--rates {a.rates!r}: {bad[0]:g} Hz is not one of {RATE_1KHZ:g}, {RATE_4KHZ:g}")
     _Logged.log_rate_hz = a.log_rate
+    _Logged.split = a.split
     warm_up_stations(Scenario(), op=True, top=True)
     for rate in rates:
         for name in CASES:

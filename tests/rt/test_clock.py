@@ -65,3 +65,42 @@ def test_needs_both_kinds_of_samples_and_resets():
 def test_bad_parameters(kw):
     with pytest.raises(ValueError):
         ClockOffsetEstimator(**kw)
+
+
+def test_the_top_kernels_samples_leave_the_estimator_as_one_call_per_command():
+    """The TOP's tick kernel hands the estimator only a tick's new bucket minimum and counts the
+    other samples (rt.toptick IO_OW_*): the estimator ends where one add_one_way per command does."""
+    import numpy as np
+
+    from mdteleop.config import Scenario
+    from mdteleop.core import messages as M
+    from mdteleop.core.messages import Command
+    from mdteleop.rt import toptick as TT
+    from mdteleop.rt.top import TopRuntime
+
+    sc = Scenario()
+    top = TopRuntime(sc, bytes(32), "127.0.0.1:0")
+    ref = ClockOffsetEstimator()
+    rng = np.random.default_rng(3)
+    handed = 0
+    try:
+        for k in range(6000):  # 3 s at 2 ms: three buckets, a new minimum now and then
+            t = 1000.0 + k * 2e-3
+            n = int(rng.integers(0, 3))
+            rows = np.array([Command(k * 3 + i + 1, t - 0.04 - 0.01 * rng.random(), (0.0, 0.0, 0.1), (0.0,) * 3,
+                                     (0.0,) * 3).to_row() for i in range(n)]).reshape(-1, M.MSG_LEN)
+            if k == 10:
+                rows[0, M.F_T_SEND] = np.nan  # not a sample
+            for r in rows:
+                ref.add_one_way(t, r[M.F_T_SEND])
+            _, flags = TT.top_tick_sim(top._tt, rows, True, False, False, t, k, 0)
+            if flags & TT.FLAG_CLOCK:
+                handed += 1
+                top._clock_sample(t)
+            if k % 50 == 0:  # the runtime's 10 Hz clock update
+                top._update_clock()
+        top._update_clock()
+        assert top.clock_est._ow == ref._ow and top.clock_est.samples == ref.samples > 5000
+        assert handed < 200  # a sample to Python in a few ticks of 6,000
+    finally:
+        top.close()

@@ -80,6 +80,15 @@ class ClockOffsetEstimator:
             self._expire(b)
         self.samples += n
 
+    def count_one_way(self, n: int) -> None:
+        """``n`` one-way samples none of which is below the minimum of its bucket: only counted (what
+        :meth:`add_one_way` does with such a sample)."""
+        self.samples += n
+
+    def one_way_min(self, t_local_s: float) -> float:
+        """The smallest one-way difference [s] of the bucket of ``t_local_s`` [s] (inf: none)."""
+        return self._ow.get(self._bucket(t_local_s), math.inf)
+
     def add_rtt(self, t_local_s: float, rtt_s: float) -> None:
         """A round-trip sample [s] measured at local time ``t_local_s``."""
         if not (math.isfinite(rtt_s) and rtt_s >= 0.0):

@@ -232,7 +232,11 @@ class TopRuntime:
     def _bind_station(self) -> None:
         """The tick kernel's handle of the current station (and simulated world)."""
         self._sim_world = self.robot.world if self._sim_inline else None
+        old = getattr(self, "_io", None)
         self._tt, self._io, self._trace_row = TT.top_tick_handle(self.station, self._sim_world, self._block, self._log_ch)
+        self._io[TT.IO_OW_BUCKET_S] = self.clock_est.bucket_s
+        if old is not None:  # the clock samples carry over (a new session resets them after this)
+            self._io[TT.IO_OW_PENDING:TT.IO_OW_BUCKET_MIN + 1] = old[TT.IO_OW_PENDING:TT.IO_OW_BUCKET_MIN + 1]
         self._outbox = self.station.outbox
 
     def _new_station(self, sc: Scenario) -> TOPS.TopStation:
@@ -347,8 +351,8 @@ class TopRuntime:
             n_out, flags = TT.top_tick_sim(self._tt, rows, True, arm_ok, decim, t_s, k - robot._tick0, time.time_ns())
         else:
             n_out, flags = self._tick_robot(k, t_s, rows, arm_ok, decim)
-        if n_rows and self._io[TT.IO_OW_N]:  # the commands' one-way clock samples, gathered by the kernel
-            self.clock_est.add_one_way_min(t_s, float(self._io[TT.IO_OW_MIN]), int(self._io[TT.IO_OW_N]))
+        if flags & TT.FLAG_CLOCK:  # a new minimum among the commands' one-way clock samples (see TT.IO_OW_*)
+            self._clock_sample(t_s)
         if flags & TT.FLAG_FAULT:
             self._sensor_fault(t_s)
         elif self._fault_active:
@@ -468,7 +472,28 @@ class TopRuntime:
             self.reporter.event("sensor_fault", "SENSOR FAULT: non-finite slave position, velocity or force reading: "
                                 "zero force, safe stop", t_s=t_s)
 
+    def _clock_sample(self, t_s: float) -> None:
+        """The tick kernel's one-way clock samples to the estimator: the new minimum and every sample
+        counted since; the kernel then compares with the estimator's minimum of the current bucket."""
+        io = self._io
+        self.clock_est.add_one_way_min(t_s, float(io[TT.IO_OW_MIN]), int(io[TT.IO_OW_PENDING]))
+        io[TT.IO_OW_PENDING] = 0.0
+        io[TT.IO_OW_BUCKET] = math.floor(t_s / self.clock_est.bucket_s)
+        io[TT.IO_OW_BUCKET_MIN] = self.clock_est.one_way_min(t_s)
+
+    def _reset_clock(self) -> None:
+        """Forget the offset to the OP clock (a new session), in the estimator and the tick kernel's io."""
+        self.clock_est.reset()
+        io = self._io
+        io[TT.IO_OW_PENDING] = 0.0
+        io[TT.IO_OW_BUCKET], io[TT.IO_OW_BUCKET_MIN] = math.nan, math.inf
+        io[TT.IO_OW_BUCKET_S] = self.clock_est.bucket_s
+
     def _update_clock(self) -> None:
+        io = self._io
+        if io[TT.IO_OW_PENDING]:  # samples the kernel only counted: the estimator's validity counts them
+            self.clock_est.count_one_way(int(io[TT.IO_OW_PENDING]))
+            io[TT.IO_OW_PENDING] = 0.0
         p = self.station.p[0]
         if self.clock_est.valid:
             p["clock_offset_s"] = self.clock_est.offset_s
@@ -523,7 +548,7 @@ class TopRuntime:
         self._bind_station()
         self._arm_pending = None
         self._arm_used = None
-        self.clock_est.reset()
+        self._reset_clock()
         if self.log is not None:
             self.log.write_json(TOPIC_TOP_SESSION, {"t_s": self.t_s, "digest": h.digest.hex() if h is not None else None,
                                                     "scenario": session_config(sc)})

@@ -42,9 +42,15 @@ IO_UNEXPECTED = 4  # received rows of a type other than COMMAND (dropped)
 IO_ARM_IGNORED = 5  # arm flags cleared while in safe stop (no ARM window open)
 IO_NON_FINITE = 6  # outgoing rows dropped because they held NaN/Inf
 IO_INBOX_DROPPED = 7  # command rows beyond the inbox capacity
-IO_OW_MIN = 8  # smallest finite t_s - t_send [s] of this tick's commands (the clock's one-way sample), if IO_OW_N
-IO_OW_N = 9  # number of commands with a finite t_s - t_send this tick
-IO_LEN = 10
+# the commands' one-way clock samples (t_s - t_send [s], rt.clock.ClockOffsetEstimator): the kernel
+# flags FLAG_CLOCK only when a tick's smallest sample is a new minimum of its bucket (or starts a
+# bucket); the other samples are only counted (IO_OW_PENDING), which is all the estimator does with them
+IO_OW_MIN = 8  # smallest finite sample of this tick [s] (when FLAG_CLOCK)
+IO_OW_PENDING = 9  # samples not yet given to the estimator
+IO_OW_BUCKET = 10  # the estimator's bucket the runtime last wrote IO_OW_BUCKET_MIN for (NaN: none)
+IO_OW_BUCKET_MIN = 11  # the estimator's minimum in that bucket [s]
+IO_OW_BUCKET_S = 12  # the estimator's bucket length [s]
+IO_LEN = 13
 
 # ---- the returned flags (bits): nothing set in the usual tick
 FLAG_FAULT = 1  # a non-finite slave position, velocity or force reading: zero force, safe stop
@@ -55,6 +61,7 @@ FLAG_MODEL_OUT = 16  # a stiffness or plane update is among the outgoing rows (a
 FLAG_RANGES = 32  # logged tick: some distance sensor has a finite reading
 FLAG_COUNTS = 64  # io holds nonzero counts (unexpected rows, arm flags ignored, rows dropped)
 FLAG_LOG_FULL = 128  # the log block is more than half full: hand it to the logger now
+FLAG_CLOCK = 256  # a one-way clock sample for the estimator in io (IO_OW_MIN, IO_OW_PENDING samples)
 
 # the log block's channels (``log_ch``): logging on (0/1), then the block channels of the records
 LOG_ON, LOG_TRACE, LOG_RANGES, LOG_COMMAND_IN = range(4)
@@ -134,6 +141,7 @@ def top_tick_handle(station: TOPS.TopStation, world=None, block=None,
     ``net.mcaplog.LogBlock`` the tick writes its log entries into, ``channels`` its block
     channels of the trace record, the distance readings and the received commands (None: no log)."""
     io = np.zeros(IO_LEN)
+    io[IO_OW_BUCKET], io[IO_OW_BUCKET_MIN], io[IO_OW_BUCKET_S] = math.nan, math.inf, 1.0
     trace = np.zeros(TRACE_LEN)
     log_ch = np.zeros(LOG_CH_LEN, dtype=np.int64)
     if block is None:  # a block that is never written (the field types stay the same)
@@ -153,14 +161,14 @@ def top_tick_handle(station: TOPS.TopStation, world=None, block=None,
 
 @njit(cache=True, error_model="numpy", inline="always")
 def _take_commands(h, rows: np.ndarray, take: bool, arm_ok: bool, stopped: bool, decim: bool, t_s: float,
-                   t_ns: int) -> int:
-    """Copy the COMMAND rows of ``rows`` into the inbox (when ``take``); returns how many.
+                   t_ns: int) -> tuple[int, bool]:
+    """Copy the COMMAND rows of ``rows`` into the inbox (when ``take``); returns how many, and
+    whether the clock samples are for the estimator (``FLAG_CLOCK``).
 
     Other types are counted and dropped; an arm flag outside an ARM window (``arm_ok``
     False) is cleared, and counted when it would have re-armed a stopped station. The
     inbox is bounded: rows beyond it are counted (later commands supersede earlier ones).
-    Every command is a one-way sample of the clock offset (``t_s - t_send`` [s], the smallest
-    finite one and their number in ``io``, for ``rt.clock.ClockOffsetEstimator``); with the
+    Every command is a one-way sample of the clock offset (``t_s - t_send`` [s]; see ``IO_OW_*``); with the
     log on, a command of a logged tick (``decim``) or one with the arm flag is logged as received."""
     inbox = h.inbox
     io = h.io
@@ -203,9 +211,14 @@ def _take_commands(h, rows: np.ndarray, take: bool, arm_ok: bool, stopped: bool,
     io[IO_UNEXPECTED] = unexpected
     io[IO_ARM_IGNORED] = ignored
     io[IO_INBOX_DROPPED] = dropped
-    io[IO_OW_N] = ow_n
-    io[IO_OW_MIN] = ow_min
-    return n
+    clock = False
+    if ow_n:
+        io[IO_OW_PENDING] += ow_n
+        # the same bucket as ClockOffsetEstimator._bucket: floor(t_local / bucket_s)
+        if math.floor(t_s / io[IO_OW_BUCKET_S]) != io[IO_OW_BUCKET] or ow_min < io[IO_OW_BUCKET_MIN]:
+            io[IO_OW_MIN] = ow_min
+            clock = True
+    return n, clock
 
 
 @njit(cache=True, error_model="numpy", inline="always")
@@ -223,7 +236,7 @@ def _station_part(h, rows: np.ndarray, take: bool, arm_ok: bool, check_fault: bo
     prev = s.status
     stalls = s.n_stalls
     contact = s.in_contact
-    n_in = _take_commands(h, rows, take, arm_ok, prev == TOPS.TOP_STOPPED, decim, t_s, t_ns)
+    n_in, clock = _take_commands(h, rows, take, arm_ok, prev == TOPS.TOP_STOPPED, decim, t_s, t_ns)
     fault = check_fault and not (math.isfinite(xsx) and math.isfinite(xsy) and math.isfinite(xsz)
                                  and math.isfinite(vsx) and math.isfinite(vsy) and math.isfinite(vsz)
                                  and math.isfinite(fmx) and math.isfinite(fmy) and math.isfinite(fmz))
@@ -266,6 +279,8 @@ def _station_part(h, rows: np.ndarray, take: bool, arm_ok: bool, check_fault: bo
         flags |= FLAG_STALL
     if model:
         flags |= FLAG_MODEL_OUT
+    if clock:
+        flags |= FLAG_CLOCK
     if io[IO_UNEXPECTED] != 0.0 or io[IO_ARM_IGNORED] != 0.0 or io[IO_NON_FINITE] != 0.0 or io[IO_INBOX_DROPPED] != 0.0:
         flags |= FLAG_COUNTS
     if decim:

@@ -749,7 +749,8 @@ class ProcessLogger(McapLogger):
     milliseconds: inside a 4 kHz control loop (250 µs per tick) each of these is a missed
     tick or a watchdog trip. Here the loop only packs each message's raw numbers
     (:meth:`write_row`: the row's float64 values; :class:`RecordChannel` records: their
-    values) with one ``struct`` call into a queue; every ``pipe_flush_s`` or 16 KiB the
+    values) with one ``struct`` call into a queue, or hands a :class:`LogBlock` of many
+    ticks' entries as one frame (:meth:`write_block`); every ``pipe_flush_s`` or 16 KiB the
     queue goes into a non-blocking pipe to a child process (``python -m
     mdteleop.net.logwriter``), which encodes the JSON with the same encoders as
     :class:`McapLogger` and owns the MCAP writer. Rare records (events, state snapshots,

@@ -454,7 +454,9 @@ def bench_processes(seconds: float, rate_hz: float, pin: bool = False) -> None:
         if not (d / "op.json").exists():
             raise SystemExit("the OP wrote no result")
         res = json.loads((d / "op.json").read_text())
-        top_stats = read_mcap(d / "top.mcap", ["/rt/stats"]).get("/rt/stats", [{}])[-1]
+        top_log = read_mcap(d / "top.mcap", ["/rt/stats", "/metrics"])
+        top_stats = top_log.get("/rt/stats", [{}])[-1]
+        top_dropped = top_log.get("/metrics", [{}])[-1].get("log_dropped", "n/a")  # the TOP's final counters
         if "ticks" not in top_stats:
             # a log writer that did not keep up may drop the final record: the TOP's summary line has the counts
             top_stats = _summary_stats((d / "top.err").read_text(errors="replace"), "top")
@@ -466,7 +468,7 @@ def bench_processes(seconds: float, rate_hz: float, pin: bool = False) -> None:
                 print(f"--- {name}:\n" + (d / f"{name}.err").read_text(errors="replace")[-3000:])
         op_log = res["runtime"].get("log", {})
         print(f"OP + TOP + relay processes at {rate_hz:g} Hz, trial {seconds:g} s (valid {res['runtime']['valid']}, "
-              f"phase {res['runtime']['phase']}; OP log dropped {op_log.get('dropped', 'n/a')})")
+              f"phase {res['runtime']['phase']}; log messages dropped: OP {op_log.get('dropped', 'n/a')}, TOP {top_dropped})")
         for name, st in (("OP", res["runtime"]["loop"]), ("TOP", top_stats)):
             if not st or "ticks" not in st:
                 print(f"  {name:3s} no loop statistics (its log has no /rt/stats: incomplete or not finished)")

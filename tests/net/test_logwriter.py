@@ -186,3 +186,34 @@ def test_a_full_log_block_drops_and_counts_and_a_closed_log_writes_what_an_adopt
     np.testing.assert_array_equal(back, np.array(rows[:13]))
     with pytest.raises(ValueError, match="log block of 100 slots not in 256"):
         M.LogBlock(100)
+
+
+def test_a_log_block_reaches_a_wrapping_log_entry_by_entry(tmp_path):
+    """A wrapper that passes unknown attributes to its log (``net.foxglove.TeeLog``: log + live view)
+    gets each entry through its own write_row / write_record, not the block handed to the log alone."""
+
+    class Tee:
+        def __init__(self, log):
+            self.log, self.seen = log, []
+
+        def __getattr__(self, name):
+            return getattr(self.log, name)
+
+        def write_row(self, row, log_time_ns=None, topic=None):
+            self.seen.append(("row", topic, log_time_ns))
+            self.log.write_row(row, log_time_ns, topic)
+
+        def write_record(self, channel, values, log_time_ns=None):
+            self.seen.append(("record", channel.topic, log_time_ns))
+            self.log.write_record(channel, values, log_time_ns)
+
+    with M.McapLogger(tmp_path / "t.mcap", station="op") as log:
+        tee = Tee(log)
+        block = M.LogBlock(4096)
+        rec = M.RecordChannel(tee, "/op/trace", ("t_s", "x_m", "f_n"), title="mdteleop.T")
+        _fill_block(block, _rows(8), 0, block.record(rec), block.row_topic("/top/command_in"))
+        M.write_block(tee, block)
+    assert tee.seen[:4] == [("row", None, 1000), ("row", "/top/command_in", 1000), ("record", "/op/trace", 1000),
+                            ("row", None, 1001)]
+    assert len(tee.seen) == 8 + 3 + 2 and block.entries == 0
+    assert len(M.read_mcap(tmp_path / "t.mcap")["/op/trace"]) == 2

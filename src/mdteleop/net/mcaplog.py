@@ -583,10 +583,11 @@ def _block_items(buf: np.ndarray) -> Iterator[tuple[int, int, list[float]]]:
 def write_block(log, block: LogBlock) -> None:
     """Hand ``block``'s entries to ``log`` and empty it: in one call to a logger that takes
     blocks (:meth:`McapLogger.write_block`, :meth:`ProcessLogger.write_block`), else one
-    ``write_row`` / ``write_record`` per entry (any other log, e.g. a live view)."""
-    take = getattr(log, "write_block", None)
-    if take is not None:
-        take(block)
+    ``write_row`` / ``write_record`` per entry (any other log, e.g. a live view, or a log and a
+    view together: a wrapper that hands unknown attributes to its log must not pass the block
+    to the log alone, so only the log's own class is asked)."""
+    if getattr(type(log), "write_block", None) is not None:
+        log.write_block(block)
         return
     _write_entries(log, block)
 

@@ -65,18 +65,15 @@ def main(argv: list[str] | None = None) -> int:
     row_head = struct.Struct("<Hq")
     block_head = struct.Struct("<3xI")
     blocks: dict[int, list] = {}  # block number -> its channels: ("row", topic or None) or ("record", channel id)
-    row_topics: set[str] = set()  # row topics registered (with their message type's schema)
+    row_dest: dict[tuple, tuple] = {}  # (topic or None, message type) -> (topic, encoder), registered
 
-    def write_row(vals: list, t: int, topic: str | None) -> None:
-        cls = L.MESSAGE_CLASSES.get(int(vals[L.F_TYPE])) if math.isfinite(vals[L.F_TYPE]) else None
-        if cls is None:
-            return  # the parent checks the type of what it writes; nothing else reaches a block
-        tp = topic or L.TOPIC_OF_TYPE[int(vals[L.F_TYPE])]
-        if tp not in row_topics:
-            row_topics.add(tp)
-            logger.register_topic(tp, L.message_schema(cls))
-        data, pub = L._ROW_ENCODERS[int(vals[L.F_TYPE])](vals)
-        logger.write_encoded(tp, data, t, pub if pub is not None else t)
+    def row_destination(topic: str | None, typ: float) -> tuple:
+        cls = L.MESSAGE_CLASSES.get(int(typ)) if math.isfinite(typ) else None
+        if cls is None:  # the kernels log rows of known types only; anything else is left out
+            return None, None
+        tp = topic or L.TOPIC_OF_TYPE[int(typ)]
+        logger.register_topic(tp, L.message_schema(cls))
+        return tp, L._ROW_ENCODERS[int(typ)]
 
     try:
         for body in _frames(sys.stdin.fileno()):
@@ -84,18 +81,25 @@ def main(argv: list[str] | None = None) -> int:
             if op == L.OP_BLOCK and logger is not None:
                 dests = blocks.get(block_head.unpack_from(body, 1)[0], ())
                 payload = np.frombuffer(body, dtype=np.float64, offset=1 + block_head.size)
+                write = logger.write_encoded
                 for ch, t, vals in L._block_items(payload):
                     if ch >= len(dests):
                         continue  # cannot happen: the parent sends a block only after its channels
                     kind, x = dests[ch]
                     if kind == "row":
-                        write_row(vals, t, x)
+                        key = (x, vals[L.F_TYPE])
+                        d = row_dest.get(key)
+                        if d is None:
+                            d = row_dest[key] = row_destination(x, vals[L.F_TYPE])
+                        if d[1] is not None:
+                            data, pub = d[1](vals)
+                            write(d[0], data, t, pub if pub is not None else t)
                         continue
                     try:
                         data = records[x][0](vals)
                     except ValueError:  # a record of the wrong length (a robot's ranges): left out, not fatal
                         continue
-                    logger.write_encoded(topics[x], data, t)
+                    write(topics[x], data, t)
                 continue
             if op == L.OP_ROW and logger is not None:
                 ch, t = row_head.unpack_from(body, 1)

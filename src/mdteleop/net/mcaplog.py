@@ -774,7 +774,8 @@ class ProcessLogger(McapLogger):
 
     When this process dies, even by SIGKILL, the child reads end-of-file and finishes the
     MCAP file (summary and footer), so a killed station still leaves a complete log (all
-    but the last ``pipe_flush_s`` of messages). The child ignores SIGINT/SIGTERM/SIGHUP (a
+    but the last ``pipe_flush_s`` of messages, and of a runtime the entries of its log block not yet handed
+    over: at most 16 ticks, ``rt.common.LOG_HANDOFF_TICKS``). The child ignores SIGINT/SIGTERM/SIGHUP (a
     Ctrl-C in the terminal reaches the whole process group) and ends only at end-of-file.
     """
 

@@ -12,6 +12,7 @@ never from the network.
 
 from __future__ import annotations
 
+import math
 import os
 import pickle
 import signal
@@ -52,6 +53,8 @@ def main(argv: list[str] | None = None) -> int:
         os.nice(5)
     except OSError:
         pass
+    import numpy as np
+
     from mdteleop.net import mcaplog as L
 
     fd = int(args[0])
@@ -60,9 +63,44 @@ def main(argv: list[str] | None = None) -> int:
     records: dict[int, tuple] = {}  # channel id -> (encoder, values struct)
     row_values = struct.Struct(f"<{L.MSG_LEN}d")
     row_head = struct.Struct("<Hq")
+    block_head = struct.Struct("<3xI")
+    blocks: dict[int, list] = {}  # block number -> its channels: ("row", topic or None) or ("record", channel id)
+    row_dest: dict[tuple, tuple] = {}  # (topic or None, message type) -> (topic, encoder), registered
+
+    def row_destination(topic: str | None, typ: float) -> tuple:
+        cls = L.MESSAGE_CLASSES.get(int(typ)) if math.isfinite(typ) else None
+        if cls is None:  # the kernels log rows of known types only; anything else is left out
+            return None, None
+        tp = topic or L.TOPIC_OF_TYPE[int(typ)]
+        logger.register_topic(tp, L.message_schema(cls))
+        return tp, L._ROW_ENCODERS[int(typ)]
+
     try:
         for body in _frames(sys.stdin.fileno()):
             op = body[0]
+            if op == L.OP_BLOCK and logger is not None:
+                dests = blocks.get(block_head.unpack_from(body, 1)[0], ())
+                payload = np.frombuffer(body, dtype=np.float64, offset=1 + block_head.size)
+                write = logger.write_encoded
+                for ch, t, vals in L._block_items(payload):
+                    if ch >= len(dests):
+                        continue  # cannot happen: the parent sends a block only after its channels
+                    kind, x = dests[ch]
+                    if kind == "row":
+                        key = (x, vals[L.F_TYPE])
+                        d = row_dest.get(key)
+                        if d is None:
+                            d = row_dest[key] = row_destination(x, vals[L.F_TYPE])
+                        if d[1] is not None:
+                            data, pub = d[1](vals)
+                            write(d[0], data, t, pub if pub is not None else t)
+                        continue
+                    try:
+                        data = records[x][0](vals)
+                    except ValueError:  # a record of the wrong length (a robot's ranges): left out, not fatal
+                        continue
+                    write(topics[x], data, t)
+                continue
             if op == L.OP_ROW and logger is not None:
                 ch, t = row_head.unpack_from(body, 1)
                 vals = row_values.unpack_from(body, 1 + row_head.size)
@@ -94,6 +132,11 @@ def main(argv: list[str] | None = None) -> int:
             elif kind == "record":
                 _, ch, fields, fmt = msg
                 records[ch] = (L.record_encoder(fields, fmt), struct.Struct(f"<{len(fields)}d"))
+            elif kind == "block":
+                _, bid, start, dests = msg
+                known = blocks.setdefault(bid, [])
+                del known[start:]
+                known.extend(dests)
             elif kind == "json":
                 _, topic, obj, t, pub = msg
                 logger.write_json(topic, obj, t, pub)

@@ -51,7 +51,9 @@ def history_push(hist: np.ndarray, head: int, count: int, t_s: float, x: float, 
     return head, count
 
 
-@njit(cache=True, error_model="numpy")
+# inlined: called every MDT tick from the compiled loops, where a call passes the ring's array
+# struct field by field and spills the caller's live values around it
+@njit(cache=True, error_model="numpy", inline="always")
 def history_at(hist: np.ndarray, head: int, count: int, t_s: float) -> tuple[float, float, float]:
     """Master position at time ``t_s`` [s], linearly interpolated between the samples around it.
 

@@ -47,7 +47,8 @@ def rls_reset(r: np.ndarray) -> None:
     r[RLS_P + 8] = P0_C
 
 
-@njit(cache=True, error_model="numpy")
+# inlined: called every in-contact tick of the TOP's compiled step (see history_at)
+@njit(cache=True, error_model="numpy", inline="always")
 def rls_update(r: np.ndarray, delta_m: float, delta_rate_m_per_s: float, one: float, force_n: float,
                lam: float) -> None:
     """One RLS step with forgetting factor ``lam`` (0 < lam <= 1) on one sample.

@@ -75,6 +75,9 @@ WORLD_STATE = np.dtype([
     ("xm_x", "f8"), ("xm_y", "f8"), ("xm_z", "f8"), ("vm_x", "f8"), ("vm_y", "f8"), ("vm_z", "f8"),
     ("cam_next", "f8"), ("cam_frame", "i8"), ("cam_head", "i8"), ("cam_count", "i8"),
     ("xq_x", "f8"), ("xq_y", "f8"), ("xq_z", "f8"),  # device position xm_* was quantised from (NaN: none yet)
+    # distance sensors: the tick of the last call and the ticks from it to the next reading
+    # (1..ds_period_ticks; 0: not counted yet), see distance_sensors
+    ("ds_last_tick", "i8"), ("ds_wait", "i8"),
 ])
 
 # The smallest normal double [-]. A device velocity below it is set to zero: when the quantised
@@ -186,8 +189,22 @@ def distance_sensors(s, q, geom: np.ndarray, rng, tick: int, ranges: np.ndarray)
     """
     for i in range(geom.shape[0]):
         ranges[i] = math.nan
-    if q.ds_period_ticks <= 0 or tick % q.ds_period_ticks != 0:
+    period = q.ds_period_ticks
+    if period <= 0:
         return
+    # a reading when ``tick % period == 0``; counted down from the last call when the ticks come
+    # one after another (the simulator's loop), so that the integer division (tens of cycles)
+    # runs only at the first call or after a driver skipped or repeated ticks
+    if s.ds_wait > 0 and tick == s.ds_last_tick + 1:
+        wait = s.ds_wait - 1
+    else:
+        r = tick % period
+        wait = period - r if r != 0 else 0
+    s.ds_last_tick = tick
+    if wait != 0:
+        s.ds_wait = wait
+        return
+    s.ds_wait = period
     for i in range(geom.shape[0]):
         r = ray_plane(s.xs_x + geom[i, 0], s.xs_y + geom[i, 1], s.xs_z + geom[i, 2],
                       geom[i, 3], geom[i, 4], geom[i, 5], q.env_nx, q.env_ny, q.env_nz, q.env_d_m)

@@ -50,6 +50,28 @@ def test_distance_sensors_range_window_and_rate():
     assert np.all(np.isnan(ranges))
 
 
+@pytest.mark.parametrize("ticks", [
+    list(range(0, 95)),  # one after another, as the simulator's loop steps them
+    list(range(3, 50)) + list(range(57, 90)) + [90, 90, 91] + list(range(35, 61)),  # skipped, repeated, back
+])
+def test_distance_readings_come_at_the_ticks_of_their_period(ticks):
+    """Readings at exactly the ticks with ``tick % ds_period_ticks == 0`` (20 at 50 Hz), however a
+    driver steps the ticks (the counted-down period falls back to the division)."""
+    _, p, st = _world(distance_noise_m=0.0, distance_noise_rel=0.0, distance_rate_hz=50.0)
+    period = int(p[0]["ds_period_ticks"])
+    assert period == 20
+    geom = W.default_sensor_geometry()
+    ranges = np.zeros(geom.shape[0])
+    rng = np.random.default_rng(0)
+    got = []
+    for tick in ticks:
+        W.distance_sensors(st[0], p[0], geom, rng, tick, ranges)
+        got.append(bool(np.all(np.isfinite(ranges))))
+        assert got[-1] or np.all(np.isnan(ranges))
+    assert got == [t % period == 0 for t in ticks]
+    assert sum(got) >= 4
+
+
 def test_camera_frame_rate_and_latency():
     _, p, st = _world(fps=100.0, camera_latency_s=0.015)
     q = np.zeros((W.CAM_QUEUE, M.MSG_LEN))

@@ -6,6 +6,7 @@ from hypothesis import strategies as st
 from mdteleop.core.displacement import (
     apply_contact_rules,
     history_at,
+    history_lookup,
     history_push,
     new_history,
     shift_formula,
@@ -123,3 +124,24 @@ def test_history_at_equals_a_plain_binary_search(n, pushes, steps, queries):
     for q in queries:
         t_s = t - q
         assert history_at(h, head, count, t_s) == _history_at_bisect(h, head, count, t_s)
+
+
+@given(st.integers(2, 40), st.integers(1, 120), st.lists(st.sampled_from([0.0, 0.001, 0.001, 0.001, 0.003, 0.05]),
+                                                          min_size=120, max_size=120),
+       st.lists(st.tuples(st.floats(-0.2, 0.3), st.integers(-3, 45)), min_size=1, max_size=20))
+def test_history_lookup_finds_the_same_pair_from_any_hint(n, pushes, steps, queries):
+    """Started from any hint (right, off by some samples, out of the ring), the lookup gives the
+    plain bisection's position bit for bit, and the age of the pair's newer sample: the hint
+    for the next lookup."""
+    h = new_history(n)
+    head, count, t = -1, 0, 0.0
+    for i in range(pushes):
+        t += steps[i]
+        head, count = history_push(h, head, count, t, math.sin(i), float(i), -0.5 * i)
+    for q, hint in queries:
+        t_s = t - q
+        x, y, z, age = history_lookup(h, head, count, t_s, hint)
+        assert (x, y, z) == _history_at_bisect(h, head, count, t_s)
+        if age >= 0:  # not clamped: the sample at ``age`` is newer than t_s, the next one not
+            assert h[(head - age) % n, 3] > t_s >= h[(head - age - 1) % n, 3]
+            assert history_lookup(h, head, count, t_s, age) == (x, y, z, age)

@@ -51,34 +51,52 @@ def history_push(hist: np.ndarray, head: int, count: int, t_s: float, x: float, 
     return head, count
 
 
+@njit(cache=True, error_model="numpy", inline="always")
+def history_at(hist: np.ndarray, head: int, count: int, t_s: float) -> tuple[float, float, float]:
+    """Master position at time ``t_s`` [s], linearly interpolated between the samples around it
+    (:func:`history_lookup` without a hint)."""
+    x, y, z, _ = history_lookup(hist, head, count, t_s, -1)
+    return x, y, z
+
+
 # inlined: called every MDT tick from the compiled loops, where a call passes the ring's array
 # struct field by field and spills the caller's live values around it
 @njit(cache=True, error_model="numpy", inline="always")
-def history_at(hist: np.ndarray, head: int, count: int, t_s: float) -> tuple[float, float, float]:
-    """Master position at time ``t_s`` [s], linearly interpolated between the samples around it.
+def history_lookup(hist: np.ndarray, head: int, count: int, t_s: float, hint: int
+                   ) -> tuple[float, float, float, int]:
+    """Master position at time ``t_s`` [s], linearly interpolated between the samples around it,
+    and the age of the newer sample of that pair (samples back from the newest; -1 when
+    clamped), to pass as ``hint`` + 1 at the next tick after one more sample was pushed.
 
     Indexed by time, not by sample count: a real-time station that misses ticks holds
     fewer samples per second, and ``x_m(t - T)`` must still be ``T`` seconds back (Eq. 4).
     Clamped to the newest and to the oldest sample held (right after start-up the lag is
-    shorter). Binary search over the ring, O(log N), started from the samples around the age
-    that the mean sample spacing predicts: at a fixed rate that age is right (give or take
-    one for rounding), and the search ends at once. The pair found is the same either way:
-    times never decrease, so only one pair of neighbours brackets ``t_s``.
+    shorter). Binary search over the ring, O(log N), started from the samples around
+    ``hint`` (an age, 0 <= hint < count) or, without one, around the age that the mean sample
+    spacing predicts: the lag moves little from tick to tick, and at a fixed rate the
+    predicted age is right (give or take one for rounding), so the search ends at once.
+    The pair found is the same either way: times never decrease, so only one pair of
+    neighbours brackets ``t_s``.
     """
     n = hist.shape[0]
     if count == 0:
-        return 0.0, 0.0, 0.0
+        return 0.0, 0.0, 0.0, -1
     if t_s >= hist[head, 3]:
-        return hist[head, 0], hist[head, 1], hist[head, 2]
+        return hist[head, 0], hist[head, 1], hist[head, 2], -1
     old = ring_wrap(head - count + 1, n)
     if t_s <= hist[old, 3]:
-        return hist[old, 0], hist[old, 1], hist[old, 2]
+        return hist[old, 0], hist[old, 1], hist[old, 2], -1
     # ages (samples back from the newest) lo < hi with t(lo) > t_s >= t(hi)
     lo = 0
     hi = count - 1
-    guess = (hist[head, 3] - t_s) / (hist[head, 3] - hist[old, 3]) * (count - 1)
-    if 0.0 <= guess < count:  # (False for NaN)
-        g = int(guess)
+    g = -1
+    if 0 <= hint < count:
+        g = hint  # the previous tick's pair, one sample older now: no division
+    else:
+        guess = (hist[head, 3] - t_s) / (hist[head, 3] - hist[old, 3]) * (count - 1)
+        if 0.0 <= guess < count:  # (False for NaN)
+            g = int(guess)
+    if g >= 0:
         for age in range(g - 1, g + 2):
             if lo < age < hi:
                 if hist[ring_wrap(head - age, n), 3] > t_s:
@@ -96,12 +114,13 @@ def history_at(hist: np.ndarray, head: int, count: int, t_s: float) -> tuple[flo
     ta = hist[a, 3]
     tb = hist[b, 3]
     if not (ta > tb):
-        return hist[b, 0], hist[b, 1], hist[b, 2]
+        return hist[b, 0], hist[b, 1], hist[b, 2], lo
     f = (ta - t_s) / (ta - tb)
     return (
         hist[a, 0] + f * (hist[b, 0] - hist[a, 0]),
         hist[a, 1] + f * (hist[b, 1] - hist[a, 1]),
         hist[a, 2] + f * (hist[b, 2] - hist[a, 2]),
+        lo,
     )
 
 

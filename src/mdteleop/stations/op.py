@@ -25,7 +25,7 @@ from mdteleop.core import messages as M
 from mdteleop.core.delay import delay_update, rtt_sample
 from mdteleop.core.displacement import (
     apply_contact_rules,
-    history_at,
+    history_lookup,
     history_push,
     new_history,
     shift_formula,
@@ -81,6 +81,7 @@ OP_STATE = np.dtype([
     ("link_gain", "f8"), ("link_stale", "i8"),
     ("arm_request", "i8"),
     ("hist_head", "i8"), ("hist_count", "i8"),
+    ("hist_age", "i8"),  # age of the history sample the last lookup found (-1: none), its next hint
     ("rx_telemetry", "i8"), ("rx_model", "i8"), ("rx_video", "i8"), ("rx_stale", "i8"),
     # plane_basis of the model plane (n), computed when a plane update is applied
     ("e1x", "f8"), ("e1y", "f8"), ("e1z", "f8"), ("e2x", "f8"), ("e2y", "f8"), ("e2z", "f8"),
@@ -222,7 +223,9 @@ def op_control(
         t_comp = s.delay_est_s + q.video_extra_s
         if q.include_dt != 0:
             t_comp += q.measuring_time_s + q.margin_s
-        lx, ly, lz = history_at(hist, s.hist_head, s.hist_count, t_s - t_comp)
+        # started from last tick's pair, one sample older after the push above
+        lx, ly, lz, s.hist_age = history_lookup(hist, s.hist_head, s.hist_count, t_s - t_comp,
+                                                s.hist_age + 1 if s.hist_age >= 0 else -1)
         sx, sy, sz = xmx - lx, xmy - ly, xmz - lz
         sig_f = shift_formula(sx, sy, sz, nx, ny, nz, q.limit_m)
         in_c = s.in_contact != 0
@@ -307,7 +310,7 @@ def new_op_map(n_cells: int, k_init_n_per_m: float | np.ndarray) -> np.ndarray:
 
 # the initial OP state, built once and copied for every station or trial
 _OP_STATE0 = make_record(OP_STATE, plane_seq=-1.0, tele_seq=-1.0, video_seq=-1.0, echo_seq=-1.0, hist_head=-1,
-                         cell=0)
+                         hist_age=-1, cell=0)
 
 
 def new_op_state() -> np.ndarray:

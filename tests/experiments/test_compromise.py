@@ -10,6 +10,7 @@ from mdteleop.experiments.compromise import (
     COMPROMISE_MODELS,
     DEFAULT_COST_MODEL,
     PerceptualCostModel,
+    best_limits,
     compromise_table,
     cost_curves,
     model_parameters,
@@ -102,6 +103,20 @@ def test_compromise_table_sits_next_to_the_papers_values():
     assert (table[names[1]] >= table[names[0]]).all()
     with pytest.raises(ValueError, match="at least one"):
         compromise_table(df, {})
+
+
+def test_a_prediction_computed_once_is_the_one_computed_here():
+    df = pd.concat([ideal_trials(d, [0.05, 0.1, 0.2, 0.35]) for d in (0.05, 0.2, 0.4)],
+                   ignore_index=True)
+    pd.testing.assert_frame_equal(best_limits(cost_curves(df)), predict_compromise(df))
+    default, other = COMPROMISE_MODELS
+    known = predict_compromise(df).assign(predicted_limit_m=0.07, at_largest_limit=True)
+    table = compromise_table(df, predictions={default: known})
+    # the given prediction is used for its model, the other model predicted here
+    assert table[f"predicted_limit_m[{default}]"].tolist() == [0.07] * 3
+    assert table[f"at_largest_limit[{default}]"].all()
+    pd.testing.assert_series_equal(table[f"predicted_limit_m[{other}]"],
+                                   compromise_table(df)[f"predicted_limit_m[{other}]"])
 
 
 def test_every_constant_has_a_unit_and_a_source():

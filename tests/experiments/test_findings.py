@@ -11,9 +11,10 @@ import pytest
 from scipy import stats as sps
 from synthetic_trial import synthetic_trial
 
-from mdteleop.experiments.compromise import trial_costs
+from mdteleop.experiments.compromise import predict_compromise, trial_costs
 from mdteleop.experiments.findings import findings, method_comparison_a, preference_proxy
 from mdteleop.experiments.protocols import experiment_a_conditions
+from mdteleop.experiments.stats import pair_rows
 from mdteleop.experiments.sweep import run_sweep
 
 
@@ -71,6 +72,12 @@ def test_method_comparison_a_means_and_variants(df_a):
     assert row["model_jump_n_sd"] == pytest.approx(cell["model_jump_n"].std(ddof=1), rel=1e-12)
     mmt = table[(table["delay_s"] == 0.4) & (table["variant"] == "MMT")].iloc[0]
     assert mmt["shift_at_contact_m_mean"] == 0.0
+    # a prediction the caller has already is the one used for the predicted limit
+    predicted = set(table.loc[table["variant"] == "MDT, predicted limit", "limit_m"])
+    pinned = predict_compromise(pair_rows(df_a, "mdt")).assign(predicted_limit_m=0.12)
+    given = method_comparison_a(df_a, compromise=pinned)
+    assert predicted != {0.12}
+    assert set(given.loc[given["variant"] == "MDT, predicted limit", "limit_m"]) == {0.12}
 
 
 def test_method_comparison_a_with_overridden_limits_never_shows_mmt_alone(df_a):

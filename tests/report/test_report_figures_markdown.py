@@ -234,8 +234,8 @@ def test_report_keeps_the_heap_before_it_out_of_the_collector_and_restores_it(tr
     df_a, _ = trials
     seen = []
     monkeypatch.setattr(markdown, "FIGURE_WORKERS", 1)  # figures drawn here, where we look
-    real = markdown.figure_compromise
-    monkeypatch.setattr(markdown, "figure_compromise",
+    real = markdown.draw_compromise
+    monkeypatch.setattr(markdown, "draw_compromise",
                         lambda *a, **k: seen.append(gc.get_freeze_count()) or real(*a, **k))
     assert gc.get_freeze_count() == 0
     write_report(tmp_path / "a", df_a)

@@ -41,6 +41,7 @@ __all__ = [
     "COMPROMISE_MODELS",
     "DEFAULT_COST_MODEL",
     "PerceptualCostModel",
+    "best_limits",
     "compromise_table",
     "cost_curves",
     "model_parameters",
@@ -202,7 +203,12 @@ def predict_compromise(
     ``paper_limit_m`` (the paper's compromise for that delay, NaN if it has none) and
     ``at_largest_limit`` (the best is the largest limit run: the cost may fall further
     beyond it, so the prediction is a lower bound)."""
-    curves = cost_curves(df_a, model)
+    return best_limits(cost_curves(df_a, model))
+
+
+def best_limits(curves: pd.DataFrame) -> pd.DataFrame:
+    """:func:`predict_compromise` from the model's :func:`cost_curves` of the trials, for a
+    caller that shows the curves too (they are the expensive part, computed once)."""
     rows = []
     for delay, curve in curves.groupby("delay_s", sort=True):
         best = curve.sort_values(["cost", "limit_m"], kind="mergesort").iloc[0]
@@ -215,13 +221,17 @@ def predict_compromise(
 
 
 def compromise_table(
-    df_a: pd.DataFrame, models: Mapping[str, PerceptualCostModel] | None = None
+    df_a: pd.DataFrame, models: Mapping[str, PerceptualCostModel] | None = None, *,
+    predictions: Mapping[str, pd.DataFrame] | None = None,
 ) -> pd.DataFrame:
     """Predicted limit per delay for each named model, next to the paper's 2/3/5 cm.
 
     Columns: ``delay_s``, ``paper_limit_m``, then ``predicted_limit_m[<name>]`` per model
     (default: :data:`COMPROMISE_MODELS`), then ``at_largest_limit[<name>]`` per model.
+    ``predictions``: model name -> :func:`predict_compromise` of ``df_a`` and that model,
+    for the models a caller has predicted already (the others are predicted here).
     """
+    predictions = {} if predictions is None else predictions
     models = COMPROMISE_MODELS if models is None else models
     if not models:
         raise ValueError("models must name at least one PerceptualCostModel")
@@ -230,7 +240,8 @@ def compromise_table(
     for name, model in models.items():
         if not isinstance(model, PerceptualCostModel):
             raise ValueError(f"model {name!r} must be a PerceptualCostModel, got {model!r}")
-        prediction = predict_compromise(df_a, model)
+        prediction = (predictions[name] if name in predictions
+                      else predict_compromise(df_a, model))
         if table is None:
             table = prediction[["delay_s", "paper_limit_m"]].copy()
         table[f"predicted_limit_m[{name}]"] = prediction["predicted_limit_m"].to_numpy()

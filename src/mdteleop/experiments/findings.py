@@ -69,7 +69,8 @@ def _close(a: float, b: float) -> bool:
 
 
 def method_comparison_a(
-    df_a: pd.DataFrame, model: PerceptualCostModel = DEFAULT_COST_MODEL, method: str = "mdt"
+    df_a: pd.DataFrame, model: PerceptualCostModel = DEFAULT_COST_MODEL, method: str = "mdt",
+    *, compromise: pd.DataFrame | None = None,
 ) -> pd.DataFrame:
     """MMT vs one MDT method (``method``: the paper's 'mdt' or the extension 'mdt-dt')
     per delay in Experiment A; rows of the other MDT method are left out.
@@ -81,11 +82,14 @@ def method_comparison_a(
     was run, 'MDT, limit X cm' for every non-zero limit run ('MDT-DT, ...' for
     ``method='mdt-dt'``). Columns ``delay_s``, ``variant``, ``limit_m``, ``n`` and
     ``<metric>_mean`` / ``<metric>_sd`` for asynchrony [s], shift at contact [m] and
-    model jump [N], over all velocities.
+    model jump [N], over all velocities. ``compromise``: the prediction of ``model`` for
+    these trials when the caller has it already (else it is computed here).
     """
     df_a = pair_rows(df_a, method) if "method" in df_a.columns else df_a
     label = METHOD_LABELS[method]
-    predicted = predict_compromise(df_a, model).set_index("delay_s")["predicted_limit_m"]
+    if compromise is None:
+        compromise = predict_compromise(df_a, model)
+    predicted = compromise.set_index("delay_s")["predicted_limit_m"]
     rows = []
     for delay, group in df_a.groupby("delay_s", sort=True):
         limits = sorted(group["limit_m"].unique())
@@ -208,11 +212,15 @@ def _verdict(directions: list[bool], sizes: list[bool]) -> str:
 
 
 def _findings_a(df_a: pd.DataFrame, method: str = "mdt",
-                comparison: pd.DataFrame | None = None) -> list[dict[str, str]]:
+                comparison: pd.DataFrame | None = None,
+                compromise: pd.DataFrame | None = None) -> list[dict[str, str]]:
     out = []
     label = METHOD_LABELS[method]
     df_a = pair_rows(df_a, method) if "method" in df_a.columns else df_a
-    comparison = method_comparison_a(df_a, method=method) if comparison is None else comparison
+    if compromise is None:
+        compromise = predict_compromise(df_a)
+    if comparison is None:
+        comparison = method_comparison_a(df_a, method=method, compromise=compromise)
     mmt = comparison[comparison["variant"] == "MMT"]
     if len(mmt):
         parts = [f"{_ms(r.delay_s)}: {r.asynchrony_s_mean * 1e3:.0f} ms"
@@ -239,8 +247,7 @@ def _findings_a(df_a: pd.DataFrame, method: str = "mdt",
             "asynchrony and jump reduced at the compromise limits",
             f"MMT → {label} (paper's limit): " + "; ".join(parts),
             _verdict(direction, direction)))
-    table = predict_compromise(df_a)
-    known = table[table["paper_limit_m"].notna()]
+    known = compromise[compromise["paper_limit_m"].notna()]
     if len(known):
         parts = [f"{_ms(r.delay_s)}: {'≥ ' if r.at_largest_limit else ''}{r.predicted_limit_m * 1e2:g} cm "
                  f"(paper {r.paper_limit_m * 1e2:g} cm)" for r in known.itertuples()]
@@ -355,7 +362,8 @@ def findings(df_a: pd.DataFrame | None = None,
              df_b: pd.DataFrame | None = None, method: str = "mdt", *,
              comparison_a: pd.DataFrame | None = None,
              statistics_b: pd.DataFrame | None = None,
-             proxy_b: pd.DataFrame | None = None) -> list[dict[str, str]]:
+             proxy_b: pd.DataFrame | None = None,
+             compromise_a: pd.DataFrame | None = None) -> list[dict[str, str]]:
     """The paper's claims with the simulated numbers and a verdict (see module docstring).
 
     ``method``: the MDT method whose trials stand for the paper's MDT ('mdt', the paper's,
@@ -367,14 +375,16 @@ def findings(df_a: pd.DataFrame | None = None,
     are not computed twice: ``comparison_a`` = :func:`method_comparison_a` of ``df_a`` and
     ``method``, ``statistics_b`` = :func:`~mdteleop.experiments.stats.experiment_b_statistics`
     of MMT vs ``method`` in ``df_b``, ``proxy_b`` = :func:`preference_proxy` of ``df_b`` and
-    ``method`` (an empty frame when ``df_b`` lacks :data:`PROXY_INPUTS`). Each one left out
-    (None) is computed here.
+    ``method`` (an empty frame when ``df_b`` lacks :data:`PROXY_INPUTS`),
+    ``compromise_a`` = :func:`~mdteleop.experiments.compromise.predict_compromise` of MMT
+    and ``method`` in ``df_a`` (default cost model). Each one left out (None) is computed
+    here.
     """
     if df_a is None and df_b is None:
         raise ValueError("findings needs df_a or df_b")
     out: list[dict[str, str]] = []
     if df_a is not None:
-        out += _findings_a(df_a, method, comparison_a)
+        out += _findings_a(df_a, method, comparison_a, compromise_a)
     if df_b is not None:
         out += _findings_b(df_b, method, statistics_b, proxy_b)
     return out

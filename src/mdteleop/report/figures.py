@@ -9,6 +9,10 @@
   for MMT vs MDT: stiffness and force error rates [%], mean max. contact force ± SD [N],
   mean task time ± SD [s], each pair annotated with its p-value.
 
+Each ``figure_*`` function computes what its figure shows from the trials and passes it to
+its ``draw_*`` function, which a caller that has computed the same (the report) calls
+directly, so nothing is computed twice.
+
 The figures use :class:`matplotlib.figure.Figure` with an explicit Agg canvas, so no
 global backend is changed. SVGs keep text as text and carry no date, so reruns of the
 same data give equal files.
@@ -31,8 +35,8 @@ from mdteleop.config import METHOD_LABELS, METHOD_TITLES
 from mdteleop.experiments.compromise import (
     DEFAULT_COST_MODEL,
     PerceptualCostModel,
+    best_limits,
     cost_curves,
-    predict_compromise,
 )
 from mdteleop.experiments.stats import (
     EXPERIMENT_A_METRICS,
@@ -48,12 +52,16 @@ __all__ = [
     "FIGURE_COMPROMISE",
     "FIGURE_STEMS",
     "FORMATS",
+    "draw_compromise",
+    "draw_experiment_a",
+    "draw_experiment_b",
     "figure_compromise",
     "figure_experiment_a",
     "figure_experiment_b",
     "figure_paths",
     "figure_stem",
     "format_p",
+    "summary_a",
 ]
 
 FIGURE_A = "experiment_a"
@@ -148,14 +156,25 @@ def _delay_label(delay_s: float) -> str:
     return f"Td = {delay_s * 1e3:g} ms"
 
 
+def summary_a(df_a: pd.DataFrame) -> pd.DataFrame:
+    """Mean, SD and n of the Experiment-A metrics per delay, target velocity and shift limit
+    (:func:`~mdteleop.experiments.stats.group_summary`): what the Fig.-6 counterpart and the
+    report's table of Experiment A show."""
+    return group_summary(df_a, EXPERIMENT_A_METRICS, by=("delay_s", "velocity_m_per_s", "limit_m"))
+
+
 def figure_experiment_a(df_a: pd.DataFrame, out_dir, stem: str = FIGURE_A,
                         method: str = "mdt", formats: tuple[str, ...] = FORMATS) -> list[Path]:
     """Fig.-6 counterpart from Experiment-A trials (columns of SPEC §6) of MMT and one MDT
     method (``method``; the other one's rows are left out); returns the paths."""
     if "method" in df_a.columns:
         df_a = pair_rows(df_a, method)
-    summary = group_summary(df_a, EXPERIMENT_A_METRICS, by=("delay_s", "velocity_m_per_s",
-                                                              "limit_m"))
+    return draw_experiment_a(summary_a(df_a), out_dir, stem=stem, method=method, formats=formats)
+
+
+def draw_experiment_a(summary: pd.DataFrame, out_dir, stem: str = FIGURE_A,
+                      method: str = "mdt", formats: tuple[str, ...] = FORMATS) -> list[Path]:
+    """:func:`figure_experiment_a` from the :func:`summary_a` of the trials."""
     delays = sorted(summary["delay_s"].unique())
     velocities = sorted(summary["velocity_m_per_s"].unique())
     limits = sorted(summary["limit_m"].unique())
@@ -206,7 +225,15 @@ def figure_compromise(
     if "method" in df_a.columns:
         df_a = pair_rows(df_a, method)
     curves = cost_curves(df_a, model)
-    best = predict_compromise(df_a, model)
+    return draw_compromise(curves, out_dir, best=best_limits(curves), stem=stem, method=method,
+                           formats=formats)
+
+
+def draw_compromise(curves: pd.DataFrame, out_dir, best: pd.DataFrame,
+                    stem: str = FIGURE_COMPROMISE, method: str = "mdt",
+                    formats: tuple[str, ...] = FORMATS) -> list[Path]:
+    """:func:`figure_compromise` from the trials' :func:`cost_curves` under the model and
+    their :func:`best_limits`."""
     fig = Figure(figsize=(7, 4.5))
     ax = fig.subplots()
     for delay, curve in curves.groupby("delay_s", sort=True):
@@ -249,10 +276,19 @@ def figure_experiment_b(
     """Table-3 counterpart from Experiment-B trials of MMT and one MDT method
     (``method``); ``statistics`` defaults to
     :func:`~mdteleop.experiments.stats.experiment_b_statistics` of that pair."""
-    methods = ("mmt", method)
     df_b = pair_rows(df_b, method)
-    table = task_performance(df_b)
-    statistics = experiment_b_statistics(df_b, methods=methods) if statistics is None else statistics
+    if statistics is None:
+        statistics = experiment_b_statistics(df_b, methods=("mmt", method))
+    return draw_experiment_b(task_performance(df_b), out_dir, statistics=statistics, stem=stem,
+                             method=method, formats=formats)
+
+
+def draw_experiment_b(table: pd.DataFrame, out_dir, statistics: pd.DataFrame,
+                      stem: str = FIGURE_B, method: str = "mdt",
+                      formats: tuple[str, ...] = FORMATS) -> list[Path]:
+    """:func:`figure_experiment_b` from the trials'
+    :func:`~mdteleop.experiments.stats.task_performance` and ``statistics``."""
+    methods = ("mmt", method)
     delays = sorted(table["delay_s"].unique())
     x = np.arange(len(delays))
     width = 0.38

@@ -26,6 +26,7 @@ from mdteleop.experiments import cpu_count
 from mdteleop.experiments.compromise import (
     COMPROMISE_MODELS,
     DEFAULT_COST_MODEL,
+    best_limits,
     compromise_table,
     cost_curves,
     model_parameters,
@@ -44,11 +45,9 @@ from mdteleop.experiments.paper import (
     for_delay,
 )
 from mdteleop.experiments.stats import (
-    EXPERIMENT_A_METRICS,
     METHOD_ORDER,
     compare_methods,
     experiment_b_statistics,
-    group_summary,
     mdt_methods,
     pair_rows,
     task_performance,
@@ -59,12 +58,13 @@ from .figures import (
     FIGURE_B,
     FIGURE_COMPROMISE,
     FORMATS,
-    figure_compromise,
-    figure_experiment_a,
-    figure_experiment_b,
+    draw_compromise,
+    draw_experiment_a,
+    draw_experiment_b,
     figure_paths,
     figure_stem,
     format_p,
+    summary_a,
 )
 
 __all__ = ["DEFAULT_ASSUMPTIONS", "FIGURES_DIR", "REPORT_FILE", "markdown_table", "write_report"]
@@ -239,10 +239,16 @@ def _frozen_heap():
         gc.unfreeze()
 
 
+_DEFAULT_MODEL_NAME = next(name for name, model in COMPROMISE_MODELS.items()
+                           if model == DEFAULT_COST_MODEL)
+
+
 class _Results:
-    """Analyses that more than one section of a report shows, each computed once per
-    report: the MMT-vs-MDT comparison of Experiment A, and the statistics and preference
-    proxy of Experiment B, per MDT method (the sections show them, the findings judge them).
+    """Analyses that more than one section or figure of a report shows, each computed once
+    per report and MDT method: of Experiment A the cost curves under the default cost
+    model, the compromise they predict and the MMT-vs-MDT comparison; of Experiment B the
+    task performance (Table 3), the statistics and the preference proxy (the sections and
+    figures show them, the findings judge them).
     """
 
     def __init__(self, df_a: pd.DataFrame | None, df_b: pd.DataFrame | None) -> None:
@@ -255,10 +261,30 @@ class _Results:
             self._done[key] = compute()
         return self._done[key]
 
+    def curves_a(self, method: str) -> pd.DataFrame:
+        """:func:`cost_curves` of MMT and ``method`` under the default cost model."""
+        return self._once("curves_a", method, lambda: cost_curves(pair_rows(self._df_a, method),
+                                                                   DEFAULT_COST_MODEL))
+
+    def compromise_a(self, method: str) -> pd.DataFrame:
+        """The predicted compromise (:func:`best_limits`) of :meth:`curves_a`."""
+        return self._once("compromise_a", method, lambda: best_limits(self.curves_a(method)))
+
     def comparison_a(self, method: str) -> pd.DataFrame:
         """:func:`method_comparison_a` of MMT vs ``method``."""
-        return self._once("comparison_a", method,
-                          lambda: method_comparison_a(self._df_a, method=method))
+        return self._once("comparison_a", method, lambda: method_comparison_a(
+            self._df_a, method=method, compromise=self.compromise_a(method)))
+
+    def compromise_table_a(self, method: str) -> pd.DataFrame:
+        """:func:`compromise_table` of MMT and ``method``."""
+        return self._once("compromise_table_a", method, lambda: compromise_table(
+            pair_rows(self._df_a, method),
+            predictions={_DEFAULT_MODEL_NAME: self.compromise_a(method)}))
+
+    def performance_b(self, method: str) -> pd.DataFrame:
+        """:func:`task_performance` of MMT and ``method``."""
+        return self._once("performance_b", method,
+                          lambda: task_performance(pair_rows(self._df_b, method)))
 
     def statistics_b(self, method: str) -> pd.DataFrame:
         """:func:`experiment_b_statistics` of MMT vs ``method``."""
@@ -287,10 +313,10 @@ def _section_a(df_a: pd.DataFrame, out: Path, figures: _Figures, results: _Resul
     n_reps = df_a["repetition"].nunique() if "repetition" in df_a else "n/a"
     lines += [f"{len(df_a)} trials, {n_reps} repetitions (simulated subjects); MMT and "
               f"{METHOD_TITLES[method]}.", ""]
-    lines += [_figure(figures.draw(figure_experiment_a, df_a, figure_stem(FIGURE_A, method), method=method), out,
+    summary = summary_a(df_a)
+    lines += [_figure(figures.draw(draw_experiment_a, summary, figure_stem(FIGURE_A, method),
+                                   method=method), out,
                       f"Experiment A, objective counterpart of Fig. 6 ({label})"), ""]
-    summary = group_summary(df_a, EXPERIMENT_A_METRICS,
-                            by=("delay_s", "velocity_m_per_s", "limit_m"))
     rows = []
     for (delay, velocity, limit), group in summary.groupby(
             ["delay_s", "velocity_m_per_s", "limit_m"], sort=True):
@@ -302,7 +328,7 @@ def _section_a(df_a: pd.DataFrame, out: Path, figures: _Figures, results: _Resul
                                   by_metric.at[metric, "sd"] * scale, decimals))
         rows.append(cells)
     lines += _section_methods_a(results, method)
-    lines += _section_compromise(df_a, out, figures, method)
+    lines += _section_compromise(out, figures, results, method)
     lines += [f"### Mean ± SD per delay, target velocity and shift limit ({label})", "",
               markdown_table(["Td [ms]", "velocity [cm/s]", "limit [cm]", "method", "n",
                               *(h for h, _, _ in _A_COLUMNS.values())], rows), ""]
@@ -339,7 +365,8 @@ def _compromise_cells(table: pd.DataFrame, delay: float, names: Sequence[str]) -
             for n in names]
 
 
-def _section_compromise(df_a: pd.DataFrame, out: Path, figures: _Figures, method: str = "mdt") -> list[str]:
+def _section_compromise(out: Path, figures: _Figures, results: _Results,
+                        method: str = "mdt") -> list[str]:
     label = METHOD_LABELS[method]
     lines = [f"### Compromise: predicted best shift limit vs. the paper ({label})", "",
              "Per trial, cost = w_async · max(0, |asynchrony| − θ)/θ + w_dist · |shift at "
@@ -347,7 +374,7 @@ def _section_compromise(df_a: pd.DataFrame, out: Path, figures: _Figures, method
              "θ the detection threshold of a haptic lead (asynchrony > 0) or lag (< 0). "
              "The cost is averaged per (delay, velocity, limit), then over velocities; the "
              "limit with the smallest mean cost is the prediction.", ""]
-    table = compromise_table(df_a)
+    table = results.compromise_table_a(method)
     names = list(COMPROMISE_MODELS)
     rows = [[_ms(r["delay_s"]), _num(r["paper_limit_m"] * 1e2, 0),
              *_compromise_cells(table, r["delay_s"], names)] for _, r in table.iterrows()]
@@ -355,15 +382,16 @@ def _section_compromise(df_a: pd.DataFrame, out: Path, figures: _Figures, method
                               *(f"predicted, {n} [cm]" for n in names)], rows), ""]
     if table[[f"at_largest_limit[{n}]" for n in names]].to_numpy().any():
         lines += [_AT_LARGEST, ""]
-    lines += _cost_curves_lines(df_a)
+    curves = results.curves_a(method)
+    lines += _cost_curves_lines(curves)
     params = model_parameters(DEFAULT_COST_MODEL)
     lines += ["Cost-model constants (default model; the variant changes only the lead "
               "threshold to 0.015 s):", "",
               markdown_table(["name", "value", "unit", "source"],
                              [[r["name"], f"{r['value']:g}", r["unit"], r["source"]]
                               for _, r in params.iterrows()]), ""]
-    lines += [_figure(figures.draw(figure_compromise, df_a, figure_stem(FIGURE_COMPROMISE, method),
-                                   model=DEFAULT_COST_MODEL, method=method),
+    lines += [_figure(figures.draw(draw_compromise, curves, figure_stem(FIGURE_COMPROMISE, method),
+                                   best=results.compromise_a(method), method=method),
                       out, f"Experiment A, perceptual cost vs shift limit ({label})"), ""]
     return lines
 
@@ -372,8 +400,8 @@ _AT_LARGEST = ("≥: the best limit is the largest one run; the cost may still f
                "the prediction is a lower bound (run larger limits with `--limits`).")
 
 
-def _cost_curves_lines(df_a: pd.DataFrame) -> list[str]:
-    curves = cost_curves(df_a, DEFAULT_COST_MODEL)
+def _cost_curves_lines(curves: pd.DataFrame) -> list[str]:
+    """The table of :func:`cost_curves` (default cost model)."""
     return ["Mean cost and its terms (default model; threshold units, velocities weighted "
             "equally):", "",
             markdown_table(["Td [ms]", "limit [cm]", "cost", "asynchrony", "distance",
@@ -400,10 +428,9 @@ def _table3_cell(sim: pd.Series | None, paper: Mapping[str, float] | None, spec)
     return f"{sim_text} ({paper_text})"
 
 
-def _table3_lines(df_b: pd.DataFrame, methods: Sequence[str], title: str) -> list[str]:
-    """Table 3 per delay for ``methods``; the paper's MMT and MDT in parentheses (none for
-    the extension, which the paper did not run)."""
-    table = task_performance(df_b[df_b["method"].isin(methods)])
+def _table3_lines(table: pd.DataFrame, methods: Sequence[str], title: str) -> list[str]:
+    """Table 3 per delay for ``methods`` from their :func:`task_performance`; the paper's
+    MMT and MDT in parentheses (none for the extension, which the paper did not run)."""
     delays = sorted(table["delay_s"].unique())
     headers = ["factor"] + [f"{_ms(d)} ms {METHOD_LABELS[m]}" for d in delays for m in methods]
     rows = []
@@ -482,10 +509,11 @@ def _section_b(df_b: pd.DataFrame, out: Path, figures: _Figures, results: _Resul
     n_subjects = df_b["subject"].nunique() if "subject" in df_b else "n/a"
     lines += [f"{len(df_b)} rounds, {n_subjects} simulated subjects.", ""]
     statistics = results.statistics_b(method)
-    lines += [_figure(figures.draw(figure_experiment_b, df_b, figure_stem(FIGURE_B, method),
+    performance = results.performance_b(method)
+    lines += [_figure(figures.draw(draw_experiment_b, performance, figure_stem(FIGURE_B, method),
                                    statistics=statistics, method=method),
                       out, f"Experiment B, counterpart of Table 3 ({label})"), ""]
-    lines += _table3_lines(df_b, methods, "### Task performance: simulation (paper's Table 3 in "
+    lines += _table3_lines(performance, methods, "### Task performance: simulation (paper's Table 3 in "
                                           "parentheses)" + ("" if method == "mdt" else f", {label}"))
     lines += _statistics_lines(statistics, methods, f"### Statistics per delay (MMT vs {label})")
     lines += _section_both_tests(df_b, method)
@@ -523,7 +551,8 @@ def _findings_table(df_a: pd.DataFrame | None, df_b: pd.DataFrame | None, result
     items = findings(df_a, df_b, method=method,
                      comparison_a=None if df_a is None else results.comparison_a(method),
                      statistics_b=None if df_b is None else results.statistics_b(method),
-                     proxy_b=None if df_b is None else results.proxy_b(method))
+                     proxy_b=None if df_b is None else results.proxy_b(method),
+                     compromise_a=None if df_a is None else results.compromise_a(method))
     return markdown_table(["claim", "paper", "simulation", "verdict"],
                           [[item["claim"], item["paper"], item["simulation"], item["verdict"]]
                            for item in items])
@@ -566,7 +595,7 @@ def _section_extension(df_a: pd.DataFrame | None, df_b: pd.DataFrame | None, out
                                   *(h for h, _, _ in _A_COLUMNS.values())],
                                  _methods_a_rows(comparison)), ""]
         names = list(COMPROMISE_MODELS)
-        tables = {m: compromise_table(pair_rows(df_a, m)) for m in (paper, ext)}
+        tables = {m: results.compromise_table_a(m) for m in (paper, ext)}
         delays = sorted(set(tables[paper]["delay_s"]) | set(tables[ext]["delay_s"]))
         rows = []
         for delay in delays:
@@ -580,22 +609,25 @@ def _section_extension(df_a: pd.DataFrame | None, df_b: pd.DataFrame | None, out
                                   *(f"{le} predicted, {n} [cm]" for n in names)], rows), ""]
         if any(t[[f"at_largest_limit[{n}]" for n in names]].to_numpy().any() for t in tables.values()):
             lines += [_AT_LARGEST, ""]
-        ext_a = pair_rows(df_a, ext)
-        lines += [f"{le}: " + _cost_curves_lines(ext_a)[0], *_cost_curves_lines(ext_a)[1:]]
-        lines += [_figure(figures.draw(figure_experiment_a, ext_a, figure_stem(FIGURE_A, ext), method=ext), out,
+        ext_curves = _cost_curves_lines(results.curves_a(ext))
+        lines += [f"{le}: " + ext_curves[0], *ext_curves[1:]]
+        lines += [_figure(figures.draw(draw_experiment_a, summary_a(pair_rows(df_a, ext)),
+                                       figure_stem(FIGURE_A, ext), method=ext), out,
                           f"Experiment A, objective counterpart of Fig. 6 ({le})"), "",
-                  _figure(figures.draw(figure_compromise, ext_a, figure_stem(FIGURE_COMPROMISE, ext),
-                                       model=DEFAULT_COST_MODEL, method=ext),
+                  _figure(figures.draw(draw_compromise, results.curves_a(ext),
+                                       figure_stem(FIGURE_COMPROMISE, ext),
+                                       best=results.compromise_a(ext), method=ext),
                           out, f"Experiment A, perceptual cost vs shift limit ({le})"), ""]
     if df_b is not None:
-        lines += _table3_lines(df_b, METHOD_ORDER,
+        lines += _table3_lines(task_performance(df_b[df_b["method"].isin(METHOD_ORDER)]),
+                               METHOD_ORDER,
                                f"### Experiment B: Table 3 with {le} (paper's values in parentheses)")
         lines += _statistics_lines(results.statistics_b(ext), ("mmt", ext),
                                    f"### Experiment B statistics: MMT vs {le} (the paper's comparison)")
         lines += _statistics_lines(experiment_b_statistics(df_b, methods=(paper, ext)), (paper, ext),
                                    f"### Experiment B statistics: {lp} vs {le} (what the extension changes)")
-        ext_b = pair_rows(df_b, ext)
-        lines += [_figure(figures.draw(figure_experiment_b, ext_b, figure_stem(FIGURE_B, ext),
+        lines += [_figure(figures.draw(draw_experiment_b, results.performance_b(ext),
+                                       figure_stem(FIGURE_B, ext),
                                        statistics=results.statistics_b(ext), method=ext),
                           out, f"Experiment B, counterpart of Table 3 ({le})"), ""]
         lines += _proxy_lines(results, ext, f"### Experiment B: preference PROXY, MMT vs {le}")

@@ -224,7 +224,7 @@ def test_experiment_a_mmt_lead_of_about_td_is_within_a_quarter_of_td():
 
 
 def test_findings_take_the_results_a_caller_has_computed():
-    from mdteleop.experiments.stats import experiment_b_statistics, pair_rows
+    from mdteleop.experiments.stats import experiment_b_statistics, task_performance
 
     data = Path(__file__).resolve().parents[1] / "data"
     df_a = pd.read_parquet(data / "reference_a_extended.parquet")
@@ -234,10 +234,15 @@ def test_findings_take_the_results_a_caller_has_computed():
         given = findings(df_a, df_b, method,
                          comparison_a=method_comparison_a(df_a, method=method),
                          statistics_b=experiment_b_statistics(pair_b, methods=("mmt", method)),
-                         proxy_b=preference_proxy(pair_b, method=method))
+                         proxy_b=preference_proxy(pair_b, method=method),
+                         compromise_a=predict_compromise(pair_rows(df_a, method)),
+                         performance_b=task_performance(pair_b))
         assert given == findings(df_a, df_b, method) and len(given) >= 5
     # what is passed is what is judged: a p-value changed in the statistics shows up
     stats = experiment_b_statistics(pair_rows(df_b, "mdt"))
     changed = findings(None, df_b, statistics_b=stats.assign(p_value=0.5))
     assert [f["simulation"] for f in changed] != [f["simulation"] for f in findings(None, df_b)]
     assert any("p = 0.500" in f["simulation"] for f in changed)
+    perf = task_performance(pair_rows(df_b, "mdt"))
+    halved = findings(None, df_b, performance_b=perf.assign(task_time_mean_s=perf["task_time_mean_s"] / 2))
+    assert [f["simulation"] for f in halved] != [f["simulation"] for f in findings(None, df_b)]

@@ -269,13 +269,21 @@ def _method_pairs(perf: pd.DataFrame, stats_b: pd.DataFrame, column: str, metric
                   method: str = "mdt"):
     """Per delay with both methods: (delay_s, MMT value, ``method``'s value, p-value of
     ``metric``, the paper's (MMT, MDT) values of ``column`` or None)."""
+    # the columns taken out once and the rows found with numpy (a pandas selection per
+    # delay in both tables was most of the Experiment-B findings' time)
+    perf_delay = perf["delay_s"].to_numpy(dtype=float)
+    perf_method = perf["method"].to_numpy()
+    values = perf[column].to_numpy(dtype=float)
+    stat_metric = stats_b["metric"].to_numpy()
+    stat_delay = stats_b["delay_s"].to_numpy(dtype=float)
+    stat_p = stats_b["p_value"].to_numpy(dtype=float)
     for delay in sorted(perf["delay_s"].unique()):
-        rows = perf[np.isclose(perf["delay_s"], delay)].set_index("method")
-        if not {"mmt", method} <= set(rows.index):
+        rows = {perf_method[i]: i for i in np.flatnonzero(np.isclose(perf_delay, delay))}
+        if not {"mmt", method} <= set(rows):
             continue
-        a, b = float(rows.at["mmt", column]), float(rows.at[method, column])
-        hit = stats_b[(stats_b["metric"] == metric) & np.isclose(stats_b["delay_s"], delay)]
-        p = float(hit["p_value"].iloc[0]) if len(hit) else math.nan
+        a, b = float(values[rows["mmt"]]), float(values[rows[method]])
+        hit = np.flatnonzero((stat_metric == metric) & np.isclose(stat_delay, delay))
+        p = float(stat_p[hit[0]]) if len(hit) else math.nan
         paper = for_delay(PAPER_TABLE3, delay)
         yield delay, a, b, p, ((paper["mmt"][column], paper["mdt"][column]) if paper else None)
 
@@ -300,11 +308,13 @@ def _rate_finding(perf: pd.DataFrame, stats_b: pd.DataFrame, column: str, metric
 
 
 def _findings_b(df_b: pd.DataFrame, method: str = "mdt", stats_b: pd.DataFrame | None = None,
-                proxy: pd.DataFrame | None = None) -> list[dict[str, str]]:
+                proxy: pd.DataFrame | None = None,
+                perf: pd.DataFrame | None = None) -> list[dict[str, str]]:
     out = []
     label = METHOD_LABELS[method]
     df_b = pair_rows(df_b, method)
-    perf = task_performance(df_b)
+    if perf is None:
+        perf = task_performance(df_b)
     if stats_b is None:
         stats_b = experiment_b_statistics(df_b, methods=("mmt", method))
     if proxy is None:
@@ -363,7 +373,8 @@ def findings(df_a: pd.DataFrame | None = None,
              comparison_a: pd.DataFrame | None = None,
              statistics_b: pd.DataFrame | None = None,
              proxy_b: pd.DataFrame | None = None,
-             compromise_a: pd.DataFrame | None = None) -> list[dict[str, str]]:
+             compromise_a: pd.DataFrame | None = None,
+             performance_b: pd.DataFrame | None = None) -> list[dict[str, str]]:
     """The paper's claims with the simulated numbers and a verdict (see module docstring).
 
     ``method``: the MDT method whose trials stand for the paper's MDT ('mdt', the paper's,
@@ -377,8 +388,9 @@ def findings(df_a: pd.DataFrame | None = None,
     of MMT vs ``method`` in ``df_b``, ``proxy_b`` = :func:`preference_proxy` of ``df_b`` and
     ``method`` (an empty frame when ``df_b`` lacks :data:`PROXY_INPUTS`),
     ``compromise_a`` = :func:`~mdteleop.experiments.compromise.predict_compromise` of MMT
-    and ``method`` in ``df_a`` (default cost model). Each one left out (None) is computed
-    here.
+    and ``method`` in ``df_a`` (default cost model), ``performance_b`` =
+    :func:`~mdteleop.experiments.stats.task_performance` of MMT and ``method`` in ``df_b``.
+    Each one left out (None) is computed here.
     """
     if df_a is None and df_b is None:
         raise ValueError("findings needs df_a or df_b")
@@ -386,7 +398,7 @@ def findings(df_a: pd.DataFrame | None = None,
     if df_a is not None:
         out += _findings_a(df_a, method, comparison_a, compromise_a)
     if df_b is not None:
-        out += _findings_b(df_b, method, statistics_b, proxy_b)
+        out += _findings_b(df_b, method, statistics_b, proxy_b, performance_b)
     return out
 
 

@@ -433,15 +433,18 @@ def _table3_lines(table: pd.DataFrame, methods: Sequence[str], title: str) -> li
     MMT and MDT in parentheses (none for the extension, which the paper did not run)."""
     delays = sorted(table["delay_s"].unique())
     headers = ["factor"] + [f"{_ms(d)} ms {METHOD_LABELS[m]}" for d in delays for m in methods]
+    # one row per (delay, method), found by key instead of a pandas mask per cell
+    by_key: dict[tuple[float, str], pd.Series] = {}
+    for _, r in table.iterrows():
+        by_key.setdefault((r["delay_s"], r["method"]), r)
     rows = []
     for spec in _TABLE3_ROWS:
         cells = [spec[0]]
         for delay in delays:
             paper_delay = for_delay(PAPER_TABLE3, delay) or {}
             for method in methods:
-                hit = table[(table["delay_s"] == delay) & (table["method"] == method)]
-                sim = hit.iloc[0] if len(hit) else None
-                cells.append(_table3_cell(sim, paper_delay.get(method), spec))
+                cells.append(_table3_cell(by_key.get((delay, method)), paper_delay.get(method),
+                                          spec))
         rows.append(cells)
     return [title, "", markdown_table(headers, rows), "",
             f"Paper values: {PAPER_SOURCE}. Rounds per delay and method: "
@@ -530,13 +533,18 @@ def _section_both_tests(df_b: pd.DataFrame, method: str = "mdt") -> list[str]:
     rows_b = df_b[df_b["method"].isin(methods)]
     t_test = compare_methods(rows_b, {m: "ttest" for m in metrics}, methods=methods)
     rank = compare_methods(rows_b, {m: "ranksums" for m in metrics}, methods=methods)
+    # p-value by (metric, delay), the first row of each, instead of a pandas mask per cell
+    p_values = []
+    for frame in (t_test, rank):
+        found: dict[tuple[str, float], float] = {}
+        for key, p in zip(zip(frame["metric"], frame["delay_s"]), frame["p_value"]):
+            found.setdefault(key, float(p))
+        p_values.append(found)
     rows = []
     for delay in sorted(rows_b["delay_s"].unique()):
         cells = [_ms(delay)]
         for metric in metrics:
-            pick = [frame[(frame["metric"] == metric) & (frame["delay_s"] == delay)]
-                    for frame in (t_test, rank)]
-            p_t, p_w = (float(f["p_value"].iloc[0]) if len(f) else math.nan for f in pick)
+            p_t, p_w = (found.get((metric, delay), math.nan) for found in p_values)
             cells.append(f"{format_p(p_t)} / {format_p(p_w)}")
         rows.append(cells)
     return ["### Both tests for every metric", "",
@@ -552,7 +560,8 @@ def _findings_table(df_a: pd.DataFrame | None, df_b: pd.DataFrame | None, result
                      comparison_a=None if df_a is None else results.comparison_a(method),
                      statistics_b=None if df_b is None else results.statistics_b(method),
                      proxy_b=None if df_b is None else results.proxy_b(method),
-                     compromise_a=None if df_a is None else results.compromise_a(method))
+                     compromise_a=None if df_a is None else results.compromise_a(method),
+                     performance_b=None if df_b is None else results.performance_b(method))
     return markdown_table(["claim", "paper", "simulation", "verdict"],
                           [[item["claim"], item["paper"], item["simulation"], item["verdict"]]
                            for item in items])

@@ -143,26 +143,75 @@ def _svg_texts(svg: bytes) -> list[str]:
 def test_figures_drawn_on_workers_equal_those_drawn_here(trials, tmp_path, monkeypatch):
     df_a, df_b = trials
     forked = markdown._Figures(tmp_path / "probe")
-    assert forked._pool is not None  # this run really draws on workers
+    assert forked._workers > 1  # this run really draws on workers
     forked.close()
     write_report(tmp_path / "forked", df_a, df_b)
+    # B alone: its figure is drawn first, its p-values sent to the workers afterwards
+    write_report(tmp_path / "forked_b", df_b=df_b)
     monkeypatch.setattr(markdown, "FIGURE_WORKERS", 1)
     serial = markdown._Figures(tmp_path / "probe")
-    assert serial._pool is None
+    assert serial._workers == 0
     write_report(tmp_path / "here", df_a, df_b)
-    forked_files, here_files = _written(tmp_path / "forked"), _written(tmp_path / "here")
-    assert sorted(forked_files) == sorted(here_files)
-    assert {"figures/experiment_a.png", "figures/compromise.svg", "figures/experiment_b.png"} <= set(forked_files)
-    for name, data in forked_files.items():
-        assert data == here_files[name], name
-        if name.endswith(".svg"):
-            assert len(_svg_texts(data)) >= 10, name
+    write_report(tmp_path / "here_b", df_b=df_b)
+    for forked_dir, here_dir in (("forked", "here"), ("forked_b", "here_b")):
+        forked_files, here_files = _written(tmp_path / forked_dir), _written(tmp_path / here_dir)
+        assert sorted(forked_files) == sorted(here_files)
+        assert "figures/experiment_b.png" in forked_files
+        for name, data in forked_files.items():
+            assert data == here_files[name], name
+            if name.endswith(".svg"):
+                assert len(_svg_texts(data)) >= 10, name
+    forked_files = _written(tmp_path / "forked")
+    assert {"figures/experiment_a.png", "figures/compromise.svg"} <= set(forked_files)
     # a worker's SVG is the one this process draws when asked for the SVG alone
     alone = figure_experiment_a(df_a, tmp_path / "alone", formats=("svg",))
     assert [p.name for p in alone] == ["experiment_a.svg"]
     assert alone[0].read_bytes() == forked_files["figures/experiment_a.svg"]
     with pytest.raises(ValueError, match="formats must be some of"):
         figure_experiment_a(df_a, tmp_path / "alone", formats=("pdf",))
+
+
+def _write_values(frame, out_dir, stem, formats, values):
+    """A figure task that writes what it got as ``values`` (and whether it waited for it)."""
+    waited = callable(values)
+    values = values() if waited else values
+    path = Path(out_dir) / f"{stem}.{formats[0]}"
+    path.write_text(f"{waited} {values.tolist()}")
+    return [path]
+
+
+@pytest.mark.skipif(markdown.cpu_count() < 2 or "fork" not in multiprocessing.get_all_start_methods(),
+                    reason="figures are drawn on forked workers only with fork and two cores")
+def test_an_argument_computed_after_the_first_figure_reaches_its_workers(tmp_path):
+    import numpy as np
+
+    computed = []
+
+    def compute(offset):
+        computed.append(offset)
+        return np.arange(6.0).reshape(2, 3) + offset
+
+    figures = markdown._Figures(tmp_path)
+    figures.draw(_write_values, pd.DataFrame(), "first",
+                 later=markdown._Later("values", (2, 3), lambda: compute(0.0)))
+    # the workers run now: a later figure's argument is computed before its tasks start
+    figures.draw(_write_values, pd.DataFrame(), "second",
+                 later=markdown._Later("values", (2, 3), lambda: compute(10.0)))
+    figures.wait()
+    assert computed == [0.0, 10.0]
+    for fmt in ("png", "svg"):
+        assert (tmp_path / f"first.{fmt}").read_text() == "True [[0.0, 1.0, 2.0], [3.0, 4.0, 5.0]]"
+        assert (tmp_path / f"second.{fmt}").read_text().startswith("False [[10.0, 11.0")
+    # a value of the wrong shape, or an error while computing it, is raised here and the
+    # figure's tasks end (they read the end of their pipe) instead of waiting
+    for bad, error in ((lambda: np.zeros(3), "values must have shape"),
+                       (lambda: 1 / 0, "division by zero")):
+        figures = markdown._Figures(tmp_path)
+        with pytest.raises((ValueError, ZeroDivisionError), match=error):
+            figures.draw(_write_values, pd.DataFrame(), "broken",
+                         later=markdown._Later("values", (2, 3), bad))
+        with pytest.raises(RuntimeError, match="report stopped before it sent"):
+            figures.wait()
 
 
 @pytest.mark.parametrize("workers", [1, 2])

@@ -47,6 +47,7 @@ from mdteleop.experiments.stats import (
 )
 
 __all__ = [
+    "B_PANEL_METRICS",
     "FIGURE_A",
     "FIGURE_B",
     "FIGURE_COMPROMISE",
@@ -55,6 +56,7 @@ __all__ = [
     "draw_compromise",
     "draw_experiment_a",
     "draw_experiment_b",
+    "experiment_b_p_values",
     "figure_compromise",
     "figure_experiment_a",
     "figure_experiment_b",
@@ -263,6 +265,9 @@ _B_PANELS = (  # (table column, sd column, stats metric, title, y label)
      "max. contact force", "mean ± SD [N]"),
     ("task_time_mean_s", "task_time_sd_s", "task_time_s", "task time", "mean ± SD [s]"),
 )
+B_PANEL_METRICS: tuple[str, ...] = tuple(panel[2] for panel in _B_PANELS)
+"""The statistics' metrics of the Experiment-B figure's panels, in order (the rows of
+:func:`experiment_b_p_values`)."""
 
 
 def figure_experiment_b(
@@ -279,28 +284,48 @@ def figure_experiment_b(
     df_b = pair_rows(df_b, method)
     if statistics is None:
         statistics = experiment_b_statistics(df_b, methods=("mmt", method))
-    return draw_experiment_b(task_performance(df_b), out_dir, statistics=statistics, stem=stem,
-                             method=method, formats=formats)
+    table = task_performance(df_b)
+    return draw_experiment_b(table, out_dir, experiment_b_p_values(table, statistics),
+                             stem=stem, method=method, formats=formats)
 
 
-def draw_experiment_b(table: pd.DataFrame, out_dir, statistics: pd.DataFrame,
+def experiment_b_p_values(table: pd.DataFrame, statistics: pd.DataFrame) -> np.ndarray:
+    """The p-values the Experiment-B figure shows: one row per panel (stiffness errors,
+    force errors, max. contact force, task time), one column per delay of ``table`` (the
+    :func:`~mdteleop.experiments.stats.task_performance`) in ascending order; NaN where
+    ``statistics`` has no test."""
+    delays = sorted(table["delay_s"].unique())
+    # with numpy on the columns (a pandas mask per panel and delay cost a tenth of the figure)
+    stat_metric = statistics["metric"].to_numpy()
+    stat_delay = statistics["delay_s"].to_numpy(dtype=float)
+    stat_p = statistics["p_value"].to_numpy(dtype=float)
+    out = np.full((len(_B_PANELS), len(delays)), math.nan)
+    for row, (_, _, metric, _, _) in enumerate(_B_PANELS):
+        for i, delay in enumerate(delays):
+            hit = np.flatnonzero((stat_metric == metric) & np.isclose(stat_delay, delay))
+            if len(hit):
+                out[row, i] = stat_p[hit[0]]
+    return out
+
+
+def draw_experiment_b(table: pd.DataFrame, out_dir, p_values,
                       stem: str = FIGURE_B, method: str = "mdt",
                       formats: tuple[str, ...] = FORMATS) -> list[Path]:
     """:func:`figure_experiment_b` from the trials'
-    :func:`~mdteleop.experiments.stats.task_performance` and ``statistics``."""
+    :func:`~mdteleop.experiments.stats.task_performance` and the
+    :func:`experiment_b_p_values` of their statistics, or a function without arguments
+    that returns them: it is called once the bars are drawn, so a report can compute the
+    statistics while a worker builds the figure."""
     methods = ("mmt", method)
     delays = sorted(table["delay_s"].unique())
     x = np.arange(len(delays))
     width = 0.38
-    # each method's rows and the p-values picked out once for all panels, with numpy on
-    # the columns (a pandas mask per panel, method and delay cost a tenth of the figure)
+    # each method's rows picked out once for all panels
     per_method = {m: table[table["method"] == m].set_index("delay_s").reindex(delays)
                   for m in methods}
-    stat_metric = statistics["metric"].to_numpy()
-    stat_delay = statistics["delay_s"].to_numpy(dtype=float)
-    stat_p = statistics["p_value"].to_numpy(dtype=float)
     fig = Figure(figsize=(11, 7.5))
     axes = fig.subplots(2, 2, squeeze=False).ravel()
+    label_at = []  # per panel: where its p-values go (data coordinates)
     for ax, (column, sd_column, metric, title, ylabel) in zip(axes, _B_PANELS):
         tops = np.zeros(len(delays))
         for j, shown in enumerate(methods):
@@ -313,11 +338,7 @@ def draw_experiment_b(table: pd.DataFrame, out_dir, statistics: pd.DataFrame,
                    yerr=errors if sd_column else None, capsize=4)
             tops = np.maximum(tops, heights + errors)
         span = max(tops.max(), 1e-9)
-        for i, delay in enumerate(delays):
-            hit = np.flatnonzero((stat_metric == metric) & np.isclose(stat_delay, delay))
-            p = float(stat_p[hit[0]]) if len(hit) else math.nan
-            ax.text(x[i], tops[i] + 0.04 * span, format_p(p), ha="center", va="bottom",
-                    fontsize="small")
+        label_at.append(tops + 0.04 * span)
         ax.set_ylim(0, 1.2 * span)
         ax.set_xticks(x, [f"{d * 1e3:g} ms" for d in delays])
         ax.set_xlabel("round-trip delay")
@@ -325,6 +346,15 @@ def draw_experiment_b(table: pd.DataFrame, out_dir, statistics: pd.DataFrame,
         ax.set_title(title, y=_TITLE_Y)
         ax.grid(axis="y", alpha=0.3)
         ax.legend(fontsize="small")
+    # the p-values last: the legend finds its place ("best") when drawn, among every artist
+    # of its axes, so the order in which they were added does not change the figure
+    p_values = np.asarray(p_values() if callable(p_values) else p_values, dtype=float)
+    if p_values.shape != (len(_B_PANELS), len(delays)):
+        raise ValueError(f"p_values must have shape {(len(_B_PANELS), len(delays))}, "
+                         f"got {p_values.shape}")
+    for ax, ys, ps in zip(axes, label_at, p_values):
+        for i, (y, p) in enumerate(zip(ys, ps)):
+            ax.text(x[i], y, format_p(float(p)), ha="center", va="bottom", fontsize="small")
     _fixed_layout(fig, left=0.8, right=0.12, bottom=0.55, top=0.65, wgap=0.85, hgap=0.75,
                   suptitle=f"Experiment B: task performance, MMT vs {METHOD_TITLES[method]} "
                            "(counterpart of Table 3)")

@@ -14,6 +14,7 @@ import gc
 import math
 import multiprocessing
 import os
+import sys
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -54,6 +55,7 @@ from mdteleop.experiments.stats import (
 )
 
 from .figures import (
+    B_PANEL_METRICS,
     FIGURE_A,
     FIGURE_B,
     FIGURE_COMPROMISE,
@@ -61,6 +63,7 @@ from .figures import (
     draw_compromise,
     draw_experiment_a,
     draw_experiment_b,
+    experiment_b_p_values,
     figure_paths,
     figure_stem,
     format_p,
@@ -168,6 +171,62 @@ FIGURE_WORKERS = 2
 """Processes that draw a report's figures (at most one per usable core)."""
 
 
+class _Later:
+    """An argument of a figure that :meth:`_Figures.draw` computes after handing the
+    figure to a worker: ``compute()`` returns a float array of ``shape``, the figure's
+    function gets it as ``name`` (the array, or where it is drawn on a worker a function
+    without arguments that waits for it)."""
+
+    def __init__(self, name: str, shape: tuple[int, ...], compute) -> None:
+        self.name, self.shape, self.compute = name, tuple(shape), compute
+
+    @property
+    def nbytes(self) -> int:
+        return 8 * math.prod(self.shape)
+
+    def value(self) -> np.ndarray:
+        array = np.ascontiguousarray(self.compute(), dtype=np.float64)
+        if array.shape != self.shape:
+            raise ValueError(f"{self.name} must have shape {self.shape}, got {array.shape}")
+        return array
+
+
+class _Received:
+    """The worker's side of a :class:`_Later`: reads the array from the read end ``fd`` of
+    a pipe the worker inherited; the report's end closed before all of it came (the
+    report failed or stopped) raises here, so the figure's task fails instead of waiting."""
+
+    def __init__(self, fd: int, shape: tuple[int, ...]) -> None:
+        self.fd, self.shape = fd, shape
+
+    def __call__(self) -> np.ndarray:
+        wanted = 8 * math.prod(self.shape)
+        chunks, got = [], 0
+        try:
+            while got < wanted:
+                chunk = os.read(self.fd, wanted - got)
+                if not chunk:
+                    raise RuntimeError(f"the report stopped before it sent the figure's values "
+                                       f"({got} of {wanted} bytes came)")
+                chunks.append(chunk)
+                got += len(chunk)
+        finally:
+            os.close(self.fd)
+        return np.frombuffer(b"".join(chunks), dtype=np.float64).reshape(self.shape)
+
+
+def _close_fds(fds: Sequence[int]) -> None:
+    """Pool initializer: close the inherited write ends of the figures' pipes, so that the
+    report's end is the only one and a worker sees their end when the report closes it."""
+    for fd in fds:
+        os.close(fd)
+
+
+_PIPE_BYTES = 65536
+"""What a new pipe holds without a reader on Linux (16 pages): a :class:`_Later` up to this
+size (less a page) is written at once, whether its figure's task has started or not."""
+
+
 class _Figures:
     """Draws the report's figures in ``directory`` on forked processes while this one
     builds the tables.
@@ -182,23 +241,64 @@ class _Figures:
     error of a figure here, the same exception it would raise in this process, so the
     report is written only after all its figures. Without ``fork`` (Windows, macOS'
     default) or with one core the figures are drawn here, in order.
+
+    The workers are forked at the first figure. A figure drawn first can take an argument
+    computed afterwards (:class:`_Later`): its tasks start building the figure while this
+    process computes the argument (the Experiment-B figure is built during the import of
+    scipy.stats that its p-values need, with a core idle otherwise) and get it through a
+    pipe each, created before the fork.
     """
 
     def __init__(self, directory: Path) -> None:
         self.directory = directory
         workers = min(FIGURE_WORKERS, cpu_count())
-        self._pool = None
-        if workers > 1 and "fork" in multiprocessing.get_all_start_methods():
-            self._pool = cf.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("fork"))
+        self._workers = workers if workers > 1 and "fork" in multiprocessing.get_all_start_methods() else 0
+        self._pool: cf.ProcessPoolExecutor | None = None
         self._pending: list[cf.Future] = []
 
-    def draw(self, function, frame: pd.DataFrame, stem: str, **kwargs: Any) -> list[Path]:
-        """``function(frame, directory, stem=stem, **kwargs)`` here or on a worker; its paths."""
-        if self._pool is None:
+    def draw(self, function, frame: pd.DataFrame, stem: str, *, later: _Later | None = None,
+             **kwargs: Any) -> list[Path]:
+        """``function(frame, directory, stem=stem, **kwargs)`` here or on a worker; its paths.
+        ``later``: one more argument, computed here after the figure's tasks started when
+        they are the first ones (else before)."""
+        if not self._workers:
+            if later is not None:
+                kwargs[later.name] = later.value()
             return function(frame, self.directory, stem=stem, **kwargs)
-        for fmt in FORMATS:
-            self._pending.append(self._pool.submit(function, frame, self.directory, stem=stem,
-                                                   formats=(fmt,), **kwargs))
+        deferred = (later is not None and self._pool is None and sys.platform == "linux"
+                    and later.nbytes <= _PIPE_BYTES - 4096)
+        if later is not None and not deferred:
+            kwargs[later.name] = later.value()
+        pipes = [os.pipe() for _ in FORMATS] if deferred else []
+        submitted = 0
+        try:
+            if self._pool is None:
+                self._pool = cf.ProcessPoolExecutor(
+                    self._workers, mp_context=multiprocessing.get_context("fork"),
+                    initializer=_close_fds, initargs=([w for _, w in pipes],))
+            for i, fmt in enumerate(FORMATS):
+                extra = {later.name: _Received(pipes[i][0], later.shape)} if deferred else {}
+                # the fork context starts every worker in the first submit: the pipes exist
+                self._pending.append(self._pool.submit(function, frame, self.directory, stem=stem,
+                                                       formats=(fmt,), **kwargs, **extra))
+                submitted += 1
+        finally:
+            for r, _ in pipes:
+                os.close(r)
+            if pipes and submitted < len(pipes):  # a submit failed: nothing to send
+                for _, w in pipes:
+                    os.close(w)
+                pipes = []
+        if pipes:
+            try:
+                data = memoryview(later.value().tobytes())
+                for _, w in pipes:  # fits into the empty pipe: never waits for the worker
+                    sent = 0
+                    while sent < len(data):
+                        sent += os.write(w, data[sent:])
+            finally:  # on an error the tasks read the end of their pipe and fail
+                for _, w in pipes:
+                    os.close(w)
         return figure_paths(self.directory, stem)
 
     def wait(self) -> None:
@@ -213,6 +313,7 @@ class _Figures:
         if self._pool is not None:
             self._pool.shutdown(wait=True, cancel_futures=True)
             self._pool = None
+        self._workers = 0
 
 
 @contextlib.contextmanager
@@ -511,11 +612,15 @@ def _section_b(df_b: pd.DataFrame, out: Path, figures: _Figures, results: _Resul
              + ("" if method == "mdt" else " (the extension)"), ""]
     n_subjects = df_b["subject"].nunique() if "subject" in df_b else "n/a"
     lines += [f"{len(df_b)} rounds, {n_subjects} simulated subjects.", ""]
-    statistics = results.statistics_b(method)
     performance = results.performance_b(method)
+    # the figure first: its workers build it while the statistics (and the import of
+    # scipy.stats) are computed here
+    p_values = _Later("p_values", (len(B_PANEL_METRICS), len(performance["delay_s"].unique())),
+                      lambda: experiment_b_p_values(performance, results.statistics_b(method)))
     lines += [_figure(figures.draw(draw_experiment_b, performance, figure_stem(FIGURE_B, method),
-                                   statistics=statistics, method=method),
+                                   later=p_values, method=method),
                       out, f"Experiment B, counterpart of Table 3 ({label})"), ""]
+    statistics = results.statistics_b(method)
     lines += _table3_lines(performance, methods, "### Task performance: simulation (paper's Table 3 in "
                                           "parentheses)" + ("" if method == "mdt" else f", {label}"))
     lines += _statistics_lines(statistics, methods, f"### Statistics per delay (MMT vs {label})")
@@ -637,7 +742,9 @@ def _section_extension(df_a: pd.DataFrame | None, df_b: pd.DataFrame | None, out
                                    f"### Experiment B statistics: {lp} vs {le} (what the extension changes)")
         lines += [_figure(figures.draw(draw_experiment_b, results.performance_b(ext),
                                        figure_stem(FIGURE_B, ext),
-                                       statistics=results.statistics_b(ext), method=ext),
+                                       p_values=experiment_b_p_values(results.performance_b(ext),
+                                                                      results.statistics_b(ext)),
+                                       method=ext),
                           out, f"Experiment B, counterpart of Table 3 ({le})"), ""]
         lines += _proxy_lines(results, ext, f"### Experiment B: preference PROXY, MMT vs {le}")
     lines += [f"### The paper's claims with {le} in place of {lp}", "",

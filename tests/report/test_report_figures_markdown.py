@@ -63,6 +63,36 @@ def test_figure_b_and_compromise(trials, tmp_path):
     assert paths[1].read_bytes() == first
 
 
+def test_png_of_an_opaque_figure_is_rgb_with_matplotlibs_pixels(tmp_path):
+    import numpy as np
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+    from PIL import Image
+
+    from mdteleop.report import figures
+
+    def figure(transparent: bool) -> Figure:
+        fig = Figure(figsize=(3, 2))
+        ax = fig.subplots()
+        ax.plot([0, 1, 2], [1, 0, 2], marker="o", label="line")
+        ax.legend()
+        if transparent:
+            fig.patch.set_alpha(0.0)
+            ax.patch.set_alpha(0.0)
+        return fig
+
+    for transparent, mode in ((False, "RGB"), (True, "RGBA")):
+        ours, theirs = figure(transparent), figure(transparent)
+        figures._Canvas(ours)
+        FigureCanvasAgg(theirs)
+        ours.savefig(tmp_path / "ours.png", dpi=150, pil_kwargs={"compress_level": 1})
+        theirs.savefig(tmp_path / "theirs.png", dpi=150, pil_kwargs={"compress_level": 1})
+        with Image.open(tmp_path / "ours.png") as a, Image.open(tmp_path / "theirs.png") as b:
+            assert (a.mode, b.mode) == (mode, "RGBA")
+            assert a.info["dpi"] == b.info["dpi"] and a.info["Software"] == b.info["Software"]
+            assert np.array_equal(np.asarray(a.convert("RGBA")), np.asarray(b))
+
+
 def test_format_p():
     assert format_p(0.01234) == "p = 0.012"
     assert format_p(0.0001) == "p < 0.001"

@@ -25,11 +25,13 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
+import matplotlib
 import numpy as np
 import pandas as pd
 from matplotlib import rc_context
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
+from PIL import Image, PngImagePlugin
 
 from mdteleop.config import METHOD_LABELS, METHOD_TITLES
 from mdteleop.experiments.compromise import (
@@ -109,10 +111,38 @@ def figure_paths(out_dir, stem: str, formats: tuple[str, ...] = FORMATS) -> list
     return [out / f"{stem}.{f}" for f in FORMATS if f in formats]
 
 
+class _Canvas(FigureCanvasAgg):
+    """Matplotlib's Agg canvas, but the PNG of an opaque figure (every one here: white
+    background) is written as RGB instead of RGBA: the same pixels with a quarter fewer
+    bytes to filter and compress (the Experiment-A figure's PNG: about 80 -> 58 ms). The
+    PNG carries the same metadata and resolution as matplotlib's."""
+
+    def print_png(self, filename_or_obj, *, metadata=None, pil_kwargs=None, **_applied):
+        # savefig hands a canvas outside matplotlib its facecolor, edgecolor, orientation
+        # and bbox_inches_restore too; it has applied them to the figure already, and
+        # matplotlib's print_png leaves them out the same way
+        FigureCanvasAgg.draw(self)
+        rgba = np.asarray(self.buffer_rgba())
+        if not (rgba[..., 3] == 255).all():  # something transparent: matplotlib's RGBA PNG
+            matplotlib.image.imsave(filename_or_obj, self.buffer_rgba(), format="png",
+                                    origin="upper", dpi=self.figure.dpi, metadata=metadata,
+                                    pil_kwargs=pil_kwargs)
+            return
+        info = PngImagePlugin.PngInfo()
+        texts = {"Software": f"Matplotlib version{matplotlib.__version__}, https://matplotlib.org/",
+                 **(metadata or {})}
+        for key, value in texts.items():
+            if value is not None:
+                info.add_text(key, value)
+        Image.fromarray(np.ascontiguousarray(rgba[..., :3])).save(
+            filename_or_obj, format="png", dpi=(self.figure.dpi, self.figure.dpi), pnginfo=info,
+            **(pil_kwargs or {}))
+
+
 def _save(fig: Figure, out_dir, stem: str, formats: tuple[str, ...] = FORMATS) -> list[Path]:
     paths = figure_paths(out_dir, stem, formats)
     Path(out_dir).mkdir(parents=True, exist_ok=True)
-    FigureCanvasAgg(fig)
+    _Canvas(fig)
     for path in paths:
         if path.suffix == ".png":
             # zlib level 1: the same pixels, 5x faster to encode than the default 6 (the

@@ -46,6 +46,7 @@ from mdteleop.experiments.paper import (
     for_delay,
 )
 from mdteleop.experiments.stats import (
+    EXPERIMENT_B_TESTS,
     METHOD_ORDER,
     compare_methods,
     experiment_b_statistics,
@@ -624,32 +625,33 @@ def _section_b(df_b: pd.DataFrame, out: Path, figures: _Figures, results: _Resul
     lines += _table3_lines(performance, methods, "### Task performance: simulation (paper's Table 3 in "
                                           "parentheses)" + ("" if method == "mdt" else f", {label}"))
     lines += _statistics_lines(statistics, methods, f"### Statistics per delay (MMT vs {label})")
-    lines += _section_both_tests(df_b, method)
+    lines += _section_both_tests(df_b, statistics, method)
     lines += _proxy_lines(results, method, f"### Preference: paper's Table 2 and a simulated PROXY ({label})")
     return lines
 
 
-def _section_both_tests(df_b: pd.DataFrame, method: str = "mdt") -> list[str]:
-    """p-values of both of the paper's tests for every Table-3 metric (robustness)."""
+def _section_both_tests(df_b: pd.DataFrame, statistics: pd.DataFrame,
+                        method: str = "mdt") -> list[str]:
+    """p-values of both of the paper's tests for every Table-3 metric (robustness);
+    ``statistics``: the report's :func:`experiment_b_statistics` of the pair, which has
+    the paper's test of each metric already, so only the other test is run here."""
     metrics = [m for m in _METRIC_LABELS if m in df_b.columns]
     if not metrics:
         return []
     methods = ("mmt", method)
     rows_b = df_b[df_b["method"].isin(methods)]
-    t_test = compare_methods(rows_b, {m: "ttest" for m in metrics}, methods=methods)
-    rank = compare_methods(rows_b, {m: "ranksums" for m in metrics}, methods=methods)
-    # p-value by (metric, delay), the first row of each, instead of a pandas mask per cell
-    p_values = []
-    for frame in (t_test, rank):
-        found: dict[tuple[str, float], float] = {}
-        for key, p in zip(zip(frame["metric"], frame["delay_s"]), frame["p_value"]):
+    other = {m: "ranksums" if EXPERIMENT_B_TESTS[m] == "ttest" else "ttest" for m in metrics}
+    extra = compare_methods(rows_b, other, methods=methods)
+    # p-value by (metric, test, delay), the first row of each, instead of a pandas mask per cell
+    found: dict[tuple[str, str, float], float] = {}
+    for frame in (statistics, extra):
+        for key, p in zip(zip(frame["metric"], frame["test"], frame["delay_s"]), frame["p_value"]):
             found.setdefault(key, float(p))
-        p_values.append(found)
     rows = []
     for delay in sorted(rows_b["delay_s"].unique()):
         cells = [_ms(delay)]
         for metric in metrics:
-            p_t, p_w = (found.get((metric, delay), math.nan) for found in p_values)
+            p_t, p_w = (found.get((metric, test, delay), math.nan) for test in ("ttest", "ranksums"))
             cells.append(f"{format_p(p_t)} / {format_p(p_w)}")
         rows.append(cells)
     return ["### Both tests for every metric", "",

@@ -168,6 +168,16 @@ def _svg_texts(svg: bytes) -> list[str]:
     return sorted(re.findall(r">([^<>]+)</text>", svg.decode()))
 
 
+class _CountedReceived(markdown._Received):
+    """markdown._Received, counting the figure tasks that wait for a value."""
+
+    made = 0
+
+    def __init__(self, fd, shape):
+        type(self).made += 1
+        super().__init__(fd, shape)
+
+
 @pytest.mark.skipif(markdown.cpu_count() < 2 or "fork" not in multiprocessing.get_all_start_methods(),
                     reason="figures are drawn on forked workers only with fork and two cores")
 def test_figures_drawn_on_workers_equal_those_drawn_here(trials, tmp_path, monkeypatch):
@@ -175,9 +185,12 @@ def test_figures_drawn_on_workers_equal_those_drawn_here(trials, tmp_path, monke
     forked = markdown._Figures(tmp_path / "probe")
     assert forked._workers > 1  # this run really draws on workers
     forked.close()
+    monkeypatch.setattr(markdown, "_Received", _CountedReceived)
     write_report(tmp_path / "forked", df_a, df_b)
-    # B alone: its figure is drawn first, its p-values sent to the workers afterwards
+    assert _CountedReceived.made == 0  # B's figure after A's: its p-values known before
+    # B alone: its figure is drawn first, its p-values sent to both tasks afterwards
     write_report(tmp_path / "forked_b", df_b=df_b)
+    assert _CountedReceived.made == 2
     monkeypatch.setattr(markdown, "FIGURE_WORKERS", 1)
     serial = markdown._Figures(tmp_path / "probe")
     assert serial._workers == 0

@@ -6,9 +6,11 @@ trials) and Experiment B with 100 simulated subjects × 16 rounds (1,600 trials)
 does, into a fresh temporary directory, and prints for each the wall time of the sweep
 (pool start, trials, persistence, consolidation), the simulated seconds, the real-time
 factor (simulated seconds / wall seconds), the time to write the figures and the report,
-and the totals. The first report pays the import of matplotlib (about 0.3 s), the first
-Experiment-B report that of scipy.stats (about 0.5 s): a CLI run of one experiment pays
-them too. Targets on a 2-core machine: both sweeps together within 4 s wall, both
+and the totals; for the report also the CPU seconds of this process and of the processes
+that draw the figures (forked, two on two cores), whose sum over the wall time says how
+busy the cores were. The first report pays the import of matplotlib (about 0.3 s), the
+first Experiment-B report that of scipy.stats (about 0.5 s): a CLI run of one experiment
+pays them too. Targets on a 2-core machine: both sweeps together within 4 s wall, both
 figures-and-report steps together within 2 s.
 
 ``--profile`` also splits the per-trial cost, serially in this process, over a sample of
@@ -23,6 +25,7 @@ Run: ``python benchmarks/bench_experiments.py [--workers 2] [--profile]`` (after
 from __future__ import annotations
 
 import argparse
+import resource
 import statistics
 import tempfile
 import time
@@ -58,11 +61,15 @@ def run_one(spec, root: Path, workers: int, batch_size: int, flush_s: float) -> 
         run = run_experiment(spec, out, None, progress=False, batch_size=batch_size,
                              flush_s=flush_s)
     sweep_s = time.perf_counter() - t0
-    t0 = time.perf_counter()
+    children = resource.getrusage(resource.RUSAGE_CHILDREN)
+    t0, cpu0 = time.perf_counter(), time.process_time()
     write_experiment_report(run)
-    report_s = time.perf_counter() - t0
+    report_s, report_cpu_s = time.perf_counter() - t0, time.process_time() - cpu0
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)  # the figure workers have ended
+    workers_cpu_s = (after.ru_utime + after.ru_stime) - (children.ru_utime + children.ru_stime)
     return {"name": spec.name, "trials": run.n_trials, "sweep_s": sweep_s,
-            "sim_s": run.simulated_s, "report_s": report_s}
+            "sim_s": run.simulated_s, "report_s": report_s, "report_cpu_s": report_cpu_s,
+            "workers_cpu_s": workers_cpu_s}
 
 
 def profile(n: int = 200) -> None:
@@ -130,7 +137,9 @@ def main() -> None:
             results.append(r)
             print(f"Experiment {r['name']}: {r['trials']} trials on {args.workers} workers in "
                   f"{r['sweep_s']:.2f} s wall ({r['sim_s']:.0f} s simulated, real-time factor "
-                  f"{r['sim_s'] / r['sweep_s']:.0f}x); figures + report {r['report_s']:.2f} s")
+                  f"{r['sim_s'] / r['sweep_s']:.0f}x); figures + report {r['report_s']:.2f} s "
+                  f"(CPU: this process {r['report_cpu_s']:.2f} s, figure workers "
+                  f"{r['workers_cpu_s']:.2f} s)")
     sweep = sum(r["sweep_s"] for r in results)
     sim = sum(r["sim_s"] for r in results)
     report = sum(r["report_s"] for r in results)

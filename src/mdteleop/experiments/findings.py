@@ -69,7 +69,8 @@ def _close(a: float, b: float) -> bool:
 
 
 def method_comparison_a(
-    df_a: pd.DataFrame, model: PerceptualCostModel = DEFAULT_COST_MODEL, method: str = "mdt"
+    df_a: pd.DataFrame, model: PerceptualCostModel = DEFAULT_COST_MODEL, method: str = "mdt",
+    *, compromise: pd.DataFrame | None = None,
 ) -> pd.DataFrame:
     """MMT vs one MDT method (``method``: the paper's 'mdt' or the extension 'mdt-dt')
     per delay in Experiment A; rows of the other MDT method are left out.
@@ -81,11 +82,14 @@ def method_comparison_a(
     was run, 'MDT, limit X cm' for every non-zero limit run ('MDT-DT, ...' for
     ``method='mdt-dt'``). Columns ``delay_s``, ``variant``, ``limit_m``, ``n`` and
     ``<metric>_mean`` / ``<metric>_sd`` for asynchrony [s], shift at contact [m] and
-    model jump [N], over all velocities.
+    model jump [N], over all velocities. ``compromise``: the prediction of ``model`` for
+    these trials when the caller has it already (else it is computed here).
     """
     df_a = pair_rows(df_a, method) if "method" in df_a.columns else df_a
     label = METHOD_LABELS[method]
-    predicted = predict_compromise(df_a, model).set_index("delay_s")["predicted_limit_m"]
+    if compromise is None:
+        compromise = predict_compromise(df_a, model)
+    predicted = compromise.set_index("delay_s")["predicted_limit_m"]
     rows = []
     for delay, group in df_a.groupby("delay_s", sort=True):
         limits = sorted(group["limit_m"].unique())
@@ -208,11 +212,15 @@ def _verdict(directions: list[bool], sizes: list[bool]) -> str:
 
 
 def _findings_a(df_a: pd.DataFrame, method: str = "mdt",
-                comparison: pd.DataFrame | None = None) -> list[dict[str, str]]:
+                comparison: pd.DataFrame | None = None,
+                compromise: pd.DataFrame | None = None) -> list[dict[str, str]]:
     out = []
     label = METHOD_LABELS[method]
     df_a = pair_rows(df_a, method) if "method" in df_a.columns else df_a
-    comparison = method_comparison_a(df_a, method=method) if comparison is None else comparison
+    if compromise is None:
+        compromise = predict_compromise(df_a)
+    if comparison is None:
+        comparison = method_comparison_a(df_a, method=method, compromise=compromise)
     mmt = comparison[comparison["variant"] == "MMT"]
     if len(mmt):
         parts = [f"{_ms(r.delay_s)}: {r.asynchrony_s_mean * 1e3:.0f} ms"
@@ -239,8 +247,7 @@ def _findings_a(df_a: pd.DataFrame, method: str = "mdt",
             "asynchrony and jump reduced at the compromise limits",
             f"MMT → {label} (paper's limit): " + "; ".join(parts),
             _verdict(direction, direction)))
-    table = predict_compromise(df_a)
-    known = table[table["paper_limit_m"].notna()]
+    known = compromise[compromise["paper_limit_m"].notna()]
     if len(known):
         parts = [f"{_ms(r.delay_s)}: {'≥ ' if r.at_largest_limit else ''}{r.predicted_limit_m * 1e2:g} cm "
                  f"(paper {r.paper_limit_m * 1e2:g} cm)" for r in known.itertuples()]
@@ -262,13 +269,21 @@ def _method_pairs(perf: pd.DataFrame, stats_b: pd.DataFrame, column: str, metric
                   method: str = "mdt"):
     """Per delay with both methods: (delay_s, MMT value, ``method``'s value, p-value of
     ``metric``, the paper's (MMT, MDT) values of ``column`` or None)."""
+    # the columns taken out once and the rows found with numpy (a pandas selection per
+    # delay in both tables was most of the Experiment-B findings' time)
+    perf_delay = perf["delay_s"].to_numpy(dtype=float)
+    perf_method = perf["method"].to_numpy()
+    values = perf[column].to_numpy(dtype=float)
+    stat_metric = stats_b["metric"].to_numpy()
+    stat_delay = stats_b["delay_s"].to_numpy(dtype=float)
+    stat_p = stats_b["p_value"].to_numpy(dtype=float)
     for delay in sorted(perf["delay_s"].unique()):
-        rows = perf[np.isclose(perf["delay_s"], delay)].set_index("method")
-        if not {"mmt", method} <= set(rows.index):
+        rows = {perf_method[i]: i for i in np.flatnonzero(np.isclose(perf_delay, delay))}
+        if not {"mmt", method} <= set(rows):
             continue
-        a, b = float(rows.at["mmt", column]), float(rows.at[method, column])
-        hit = stats_b[(stats_b["metric"] == metric) & np.isclose(stats_b["delay_s"], delay)]
-        p = float(hit["p_value"].iloc[0]) if len(hit) else math.nan
+        a, b = float(values[rows["mmt"]]), float(values[rows[method]])
+        hit = np.flatnonzero((stat_metric == metric) & np.isclose(stat_delay, delay))
+        p = float(stat_p[hit[0]]) if len(hit) else math.nan
         paper = for_delay(PAPER_TABLE3, delay)
         yield delay, a, b, p, ((paper["mmt"][column], paper["mdt"][column]) if paper else None)
 
@@ -293,11 +308,13 @@ def _rate_finding(perf: pd.DataFrame, stats_b: pd.DataFrame, column: str, metric
 
 
 def _findings_b(df_b: pd.DataFrame, method: str = "mdt", stats_b: pd.DataFrame | None = None,
-                proxy: pd.DataFrame | None = None) -> list[dict[str, str]]:
+                proxy: pd.DataFrame | None = None,
+                perf: pd.DataFrame | None = None) -> list[dict[str, str]]:
     out = []
     label = METHOD_LABELS[method]
     df_b = pair_rows(df_b, method)
-    perf = task_performance(df_b)
+    if perf is None:
+        perf = task_performance(df_b)
     if stats_b is None:
         stats_b = experiment_b_statistics(df_b, methods=("mmt", method))
     if proxy is None:
@@ -355,7 +372,9 @@ def findings(df_a: pd.DataFrame | None = None,
              df_b: pd.DataFrame | None = None, method: str = "mdt", *,
              comparison_a: pd.DataFrame | None = None,
              statistics_b: pd.DataFrame | None = None,
-             proxy_b: pd.DataFrame | None = None) -> list[dict[str, str]]:
+             proxy_b: pd.DataFrame | None = None,
+             compromise_a: pd.DataFrame | None = None,
+             performance_b: pd.DataFrame | None = None) -> list[dict[str, str]]:
     """The paper's claims with the simulated numbers and a verdict (see module docstring).
 
     ``method``: the MDT method whose trials stand for the paper's MDT ('mdt', the paper's,
@@ -367,16 +386,19 @@ def findings(df_a: pd.DataFrame | None = None,
     are not computed twice: ``comparison_a`` = :func:`method_comparison_a` of ``df_a`` and
     ``method``, ``statistics_b`` = :func:`~mdteleop.experiments.stats.experiment_b_statistics`
     of MMT vs ``method`` in ``df_b``, ``proxy_b`` = :func:`preference_proxy` of ``df_b`` and
-    ``method`` (an empty frame when ``df_b`` lacks :data:`PROXY_INPUTS`). Each one left out
-    (None) is computed here.
+    ``method`` (an empty frame when ``df_b`` lacks :data:`PROXY_INPUTS`),
+    ``compromise_a`` = :func:`~mdteleop.experiments.compromise.predict_compromise` of MMT
+    and ``method`` in ``df_a`` (default cost model), ``performance_b`` =
+    :func:`~mdteleop.experiments.stats.task_performance` of MMT and ``method`` in ``df_b``.
+    Each one left out (None) is computed here.
     """
     if df_a is None and df_b is None:
         raise ValueError("findings needs df_a or df_b")
     out: list[dict[str, str]] = []
     if df_a is not None:
-        out += _findings_a(df_a, method, comparison_a)
+        out += _findings_a(df_a, method, comparison_a, compromise_a)
     if df_b is not None:
-        out += _findings_b(df_b, method, statistics_b, proxy_b)
+        out += _findings_b(df_b, method, statistics_b, proxy_b, performance_b)
     return out
 
 

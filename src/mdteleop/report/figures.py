@@ -9,6 +9,10 @@
   for MMT vs MDT: stiffness and force error rates [%], mean max. contact force ± SD [N],
   mean task time ± SD [s], each pair annotated with its p-value.
 
+Each ``figure_*`` function computes what its figure shows from the trials and passes it to
+its ``draw_*`` function, which a caller that has computed the same (the report) calls
+directly, so nothing is computed twice.
+
 The figures use :class:`matplotlib.figure.Figure` with an explicit Agg canvas, so no
 global backend is changed. SVGs keep text as text and carry no date, so reruns of the
 same data give equal files.
@@ -21,18 +25,20 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
+import matplotlib
 import numpy as np
 import pandas as pd
 from matplotlib import rc_context
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
+from PIL import Image, PngImagePlugin
 
 from mdteleop.config import METHOD_LABELS, METHOD_TITLES
 from mdteleop.experiments.compromise import (
     DEFAULT_COST_MODEL,
     PerceptualCostModel,
+    best_limits,
     cost_curves,
-    predict_compromise,
 )
 from mdteleop.experiments.stats import (
     EXPERIMENT_A_METRICS,
@@ -43,17 +49,23 @@ from mdteleop.experiments.stats import (
 )
 
 __all__ = [
+    "B_PANEL_METRICS",
     "FIGURE_A",
     "FIGURE_B",
     "FIGURE_COMPROMISE",
     "FIGURE_STEMS",
     "FORMATS",
+    "draw_compromise",
+    "draw_experiment_a",
+    "draw_experiment_b",
+    "experiment_b_p_values",
     "figure_compromise",
     "figure_experiment_a",
     "figure_experiment_b",
     "figure_paths",
     "figure_stem",
     "format_p",
+    "summary_a",
 ]
 
 FIGURE_A = "experiment_a"
@@ -99,10 +111,38 @@ def figure_paths(out_dir, stem: str, formats: tuple[str, ...] = FORMATS) -> list
     return [out / f"{stem}.{f}" for f in FORMATS if f in formats]
 
 
+class _Canvas(FigureCanvasAgg):
+    """Matplotlib's Agg canvas, but the PNG of an opaque figure (every one here: white
+    background) is written as RGB instead of RGBA: the same pixels with a quarter fewer
+    bytes to filter and compress (the Experiment-A figure's PNG: about 80 -> 58 ms). The
+    PNG carries the same metadata and resolution as matplotlib's."""
+
+    def print_png(self, filename_or_obj, *, metadata=None, pil_kwargs=None, **_applied):
+        # savefig hands a canvas outside matplotlib its facecolor, edgecolor, orientation
+        # and bbox_inches_restore too; it has applied them to the figure already, and
+        # matplotlib's print_png leaves them out the same way
+        FigureCanvasAgg.draw(self)
+        rgba = np.asarray(self.buffer_rgba())
+        if not (rgba[..., 3] == 255).all():  # something transparent: matplotlib's RGBA PNG
+            matplotlib.image.imsave(filename_or_obj, self.buffer_rgba(), format="png",
+                                    origin="upper", dpi=self.figure.dpi, metadata=metadata,
+                                    pil_kwargs=pil_kwargs)
+            return
+        info = PngImagePlugin.PngInfo()
+        texts = {"Software": f"Matplotlib version{matplotlib.__version__}, https://matplotlib.org/",
+                 **(metadata or {})}
+        for key, value in texts.items():
+            if value is not None:
+                info.add_text(key, value)
+        Image.fromarray(np.ascontiguousarray(rgba[..., :3])).save(
+            filename_or_obj, format="png", dpi=(self.figure.dpi, self.figure.dpi), pnginfo=info,
+            **(pil_kwargs or {}))
+
+
 def _save(fig: Figure, out_dir, stem: str, formats: tuple[str, ...] = FORMATS) -> list[Path]:
     paths = figure_paths(out_dir, stem, formats)
     Path(out_dir).mkdir(parents=True, exist_ok=True)
-    FigureCanvasAgg(fig)
+    _Canvas(fig)
     for path in paths:
         if path.suffix == ".png":
             # zlib level 1: the same pixels, 5x faster to encode than the default 6 (the
@@ -148,14 +188,25 @@ def _delay_label(delay_s: float) -> str:
     return f"Td = {delay_s * 1e3:g} ms"
 
 
+def summary_a(df_a: pd.DataFrame) -> pd.DataFrame:
+    """Mean, SD and n of the Experiment-A metrics per delay, target velocity and shift limit
+    (:func:`~mdteleop.experiments.stats.group_summary`): what the Fig.-6 counterpart and the
+    report's table of Experiment A show."""
+    return group_summary(df_a, EXPERIMENT_A_METRICS, by=("delay_s", "velocity_m_per_s", "limit_m"))
+
+
 def figure_experiment_a(df_a: pd.DataFrame, out_dir, stem: str = FIGURE_A,
                         method: str = "mdt", formats: tuple[str, ...] = FORMATS) -> list[Path]:
     """Fig.-6 counterpart from Experiment-A trials (columns of SPEC §6) of MMT and one MDT
     method (``method``; the other one's rows are left out); returns the paths."""
     if "method" in df_a.columns:
         df_a = pair_rows(df_a, method)
-    summary = group_summary(df_a, EXPERIMENT_A_METRICS, by=("delay_s", "velocity_m_per_s",
-                                                              "limit_m"))
+    return draw_experiment_a(summary_a(df_a), out_dir, stem=stem, method=method, formats=formats)
+
+
+def draw_experiment_a(summary: pd.DataFrame, out_dir, stem: str = FIGURE_A,
+                      method: str = "mdt", formats: tuple[str, ...] = FORMATS) -> list[Path]:
+    """:func:`figure_experiment_a` from the :func:`summary_a` of the trials."""
     delays = sorted(summary["delay_s"].unique())
     velocities = sorted(summary["velocity_m_per_s"].unique())
     limits = sorted(summary["limit_m"].unique())
@@ -206,7 +257,15 @@ def figure_compromise(
     if "method" in df_a.columns:
         df_a = pair_rows(df_a, method)
     curves = cost_curves(df_a, model)
-    best = predict_compromise(df_a, model)
+    return draw_compromise(curves, out_dir, best=best_limits(curves), stem=stem, method=method,
+                           formats=formats)
+
+
+def draw_compromise(curves: pd.DataFrame, out_dir, best: pd.DataFrame,
+                    stem: str = FIGURE_COMPROMISE, method: str = "mdt",
+                    formats: tuple[str, ...] = FORMATS) -> list[Path]:
+    """:func:`figure_compromise` from the trials' :func:`cost_curves` under the model and
+    their :func:`best_limits`."""
     fig = Figure(figsize=(7, 4.5))
     ax = fig.subplots()
     for delay, curve in curves.groupby("delay_s", sort=True):
@@ -236,6 +295,9 @@ _B_PANELS = (  # (table column, sd column, stats metric, title, y label)
      "max. contact force", "mean ± SD [N]"),
     ("task_time_mean_s", "task_time_sd_s", "task_time_s", "task time", "mean ± SD [s]"),
 )
+B_PANEL_METRICS: tuple[str, ...] = tuple(panel[2] for panel in _B_PANELS)
+"""The statistics' metrics of the Experiment-B figure's panels, in order (the rows of
+:func:`experiment_b_p_values`)."""
 
 
 def figure_experiment_b(
@@ -249,22 +311,51 @@ def figure_experiment_b(
     """Table-3 counterpart from Experiment-B trials of MMT and one MDT method
     (``method``); ``statistics`` defaults to
     :func:`~mdteleop.experiments.stats.experiment_b_statistics` of that pair."""
-    methods = ("mmt", method)
     df_b = pair_rows(df_b, method)
+    if statistics is None:
+        statistics = experiment_b_statistics(df_b, methods=("mmt", method))
     table = task_performance(df_b)
-    statistics = experiment_b_statistics(df_b, methods=methods) if statistics is None else statistics
+    return draw_experiment_b(table, out_dir, experiment_b_p_values(table, statistics),
+                             stem=stem, method=method, formats=formats)
+
+
+def experiment_b_p_values(table: pd.DataFrame, statistics: pd.DataFrame) -> np.ndarray:
+    """The p-values the Experiment-B figure shows: one row per panel (stiffness errors,
+    force errors, max. contact force, task time), one column per delay of ``table`` (the
+    :func:`~mdteleop.experiments.stats.task_performance`) in ascending order; NaN where
+    ``statistics`` has no test."""
     delays = sorted(table["delay_s"].unique())
-    x = np.arange(len(delays))
-    width = 0.38
-    # each method's rows and the p-values picked out once for all panels, with numpy on
-    # the columns (a pandas mask per panel, method and delay cost a tenth of the figure)
-    per_method = {m: table[table["method"] == m].set_index("delay_s").reindex(delays)
-                  for m in methods}
+    # with numpy on the columns (a pandas mask per panel and delay cost a tenth of the figure)
     stat_metric = statistics["metric"].to_numpy()
     stat_delay = statistics["delay_s"].to_numpy(dtype=float)
     stat_p = statistics["p_value"].to_numpy(dtype=float)
+    out = np.full((len(_B_PANELS), len(delays)), math.nan)
+    for row, (_, _, metric, _, _) in enumerate(_B_PANELS):
+        for i, delay in enumerate(delays):
+            hit = np.flatnonzero((stat_metric == metric) & np.isclose(stat_delay, delay))
+            if len(hit):
+                out[row, i] = stat_p[hit[0]]
+    return out
+
+
+def draw_experiment_b(table: pd.DataFrame, out_dir, p_values,
+                      stem: str = FIGURE_B, method: str = "mdt",
+                      formats: tuple[str, ...] = FORMATS) -> list[Path]:
+    """:func:`figure_experiment_b` from the trials'
+    :func:`~mdteleop.experiments.stats.task_performance` and the
+    :func:`experiment_b_p_values` of their statistics, or a function without arguments
+    that returns them: it is called once the bars are drawn, so a report can compute the
+    statistics while a worker builds the figure."""
+    methods = ("mmt", method)
+    delays = sorted(table["delay_s"].unique())
+    x = np.arange(len(delays))
+    width = 0.38
+    # each method's rows picked out once for all panels
+    per_method = {m: table[table["method"] == m].set_index("delay_s").reindex(delays)
+                  for m in methods}
     fig = Figure(figsize=(11, 7.5))
     axes = fig.subplots(2, 2, squeeze=False).ravel()
+    label_at = []  # per panel: where its p-values go (data coordinates)
     for ax, (column, sd_column, metric, title, ylabel) in zip(axes, _B_PANELS):
         tops = np.zeros(len(delays))
         for j, shown in enumerate(methods):
@@ -277,11 +368,7 @@ def figure_experiment_b(
                    yerr=errors if sd_column else None, capsize=4)
             tops = np.maximum(tops, heights + errors)
         span = max(tops.max(), 1e-9)
-        for i, delay in enumerate(delays):
-            hit = np.flatnonzero((stat_metric == metric) & np.isclose(stat_delay, delay))
-            p = float(stat_p[hit[0]]) if len(hit) else math.nan
-            ax.text(x[i], tops[i] + 0.04 * span, format_p(p), ha="center", va="bottom",
-                    fontsize="small")
+        label_at.append(tops + 0.04 * span)
         ax.set_ylim(0, 1.2 * span)
         ax.set_xticks(x, [f"{d * 1e3:g} ms" for d in delays])
         ax.set_xlabel("round-trip delay")
@@ -289,6 +376,15 @@ def figure_experiment_b(
         ax.set_title(title, y=_TITLE_Y)
         ax.grid(axis="y", alpha=0.3)
         ax.legend(fontsize="small")
+    # the p-values last: the legend finds its place ("best") when drawn, among every artist
+    # of its axes, so the order in which they were added does not change the figure
+    p_values = np.asarray(p_values() if callable(p_values) else p_values, dtype=float)
+    if p_values.shape != (len(_B_PANELS), len(delays)):
+        raise ValueError(f"p_values must have shape {(len(_B_PANELS), len(delays))}, "
+                         f"got {p_values.shape}")
+    for ax, ys, ps in zip(axes, label_at, p_values):
+        for i, (y, p) in enumerate(zip(ys, ps)):
+            ax.text(x[i], y, format_p(float(p)), ha="center", va="bottom", fontsize="small")
     _fixed_layout(fig, left=0.8, right=0.12, bottom=0.55, top=0.65, wgap=0.85, hgap=0.75,
                   suptitle=f"Experiment B: task performance, MMT vs {METHOD_TITLES[method]} "
                            "(counterpart of Table 3)")

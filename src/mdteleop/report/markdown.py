@@ -14,6 +14,7 @@ import gc
 import math
 import multiprocessing
 import os
+import sys
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -26,6 +27,7 @@ from mdteleop.experiments import cpu_count
 from mdteleop.experiments.compromise import (
     COMPROMISE_MODELS,
     DEFAULT_COST_MODEL,
+    best_limits,
     compromise_table,
     cost_curves,
     model_parameters,
@@ -44,27 +46,29 @@ from mdteleop.experiments.paper import (
     for_delay,
 )
 from mdteleop.experiments.stats import (
-    EXPERIMENT_A_METRICS,
+    EXPERIMENT_B_TESTS,
     METHOD_ORDER,
     compare_methods,
     experiment_b_statistics,
-    group_summary,
     mdt_methods,
     pair_rows,
     task_performance,
 )
 
 from .figures import (
+    B_PANEL_METRICS,
     FIGURE_A,
     FIGURE_B,
     FIGURE_COMPROMISE,
     FORMATS,
-    figure_compromise,
-    figure_experiment_a,
-    figure_experiment_b,
+    draw_compromise,
+    draw_experiment_a,
+    draw_experiment_b,
+    experiment_b_p_values,
     figure_paths,
     figure_stem,
     format_p,
+    summary_a,
 )
 
 __all__ = ["DEFAULT_ASSUMPTIONS", "FIGURES_DIR", "REPORT_FILE", "markdown_table", "write_report"]
@@ -168,6 +172,62 @@ FIGURE_WORKERS = 2
 """Processes that draw a report's figures (at most one per usable core)."""
 
 
+class _Later:
+    """An argument of a figure that :meth:`_Figures.draw` computes after handing the
+    figure to a worker: ``compute()`` returns a float array of ``shape``, the figure's
+    function gets it as ``name`` (the array, or where it is drawn on a worker a function
+    without arguments that waits for it)."""
+
+    def __init__(self, name: str, shape: tuple[int, ...], compute) -> None:
+        self.name, self.shape, self.compute = name, tuple(shape), compute
+
+    @property
+    def nbytes(self) -> int:
+        return 8 * math.prod(self.shape)
+
+    def value(self) -> np.ndarray:
+        array = np.ascontiguousarray(self.compute(), dtype=np.float64)
+        if array.shape != self.shape:
+            raise ValueError(f"{self.name} must have shape {self.shape}, got {array.shape}")
+        return array
+
+
+class _Received:
+    """The worker's side of a :class:`_Later`: reads the array from the read end ``fd`` of
+    a pipe the worker inherited; the report's end closed before all of it came (the
+    report failed or stopped) raises here, so the figure's task fails instead of waiting."""
+
+    def __init__(self, fd: int, shape: tuple[int, ...]) -> None:
+        self.fd, self.shape = fd, shape
+
+    def __call__(self) -> np.ndarray:
+        wanted = 8 * math.prod(self.shape)
+        chunks, got = [], 0
+        try:
+            while got < wanted:
+                chunk = os.read(self.fd, wanted - got)
+                if not chunk:
+                    raise RuntimeError(f"the report stopped before it sent the figure's values "
+                                       f"({got} of {wanted} bytes came)")
+                chunks.append(chunk)
+                got += len(chunk)
+        finally:
+            os.close(self.fd)
+        return np.frombuffer(b"".join(chunks), dtype=np.float64).reshape(self.shape)
+
+
+def _close_fds(fds: Sequence[int]) -> None:
+    """Pool initializer: close the inherited write ends of the figures' pipes, so that the
+    report's end is the only one and a worker sees their end when the report closes it."""
+    for fd in fds:
+        os.close(fd)
+
+
+_PIPE_BYTES = 65536
+"""What a new pipe holds without a reader on Linux (16 pages): a :class:`_Later` up to this
+size (less a page) is written at once, whether its figure's task has started or not."""
+
+
 class _Figures:
     """Draws the report's figures in ``directory`` on forked processes while this one
     builds the tables.
@@ -182,23 +242,64 @@ class _Figures:
     error of a figure here, the same exception it would raise in this process, so the
     report is written only after all its figures. Without ``fork`` (Windows, macOS'
     default) or with one core the figures are drawn here, in order.
+
+    The workers are forked at the first figure. A figure drawn first can take an argument
+    computed afterwards (:class:`_Later`): its tasks start building the figure while this
+    process computes the argument (the Experiment-B figure is built during the import of
+    scipy.stats that its p-values need, with a core idle otherwise) and get it through a
+    pipe each, created before the fork.
     """
 
     def __init__(self, directory: Path) -> None:
         self.directory = directory
         workers = min(FIGURE_WORKERS, cpu_count())
-        self._pool = None
-        if workers > 1 and "fork" in multiprocessing.get_all_start_methods():
-            self._pool = cf.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("fork"))
+        self._workers = workers if workers > 1 and "fork" in multiprocessing.get_all_start_methods() else 0
+        self._pool: cf.ProcessPoolExecutor | None = None
         self._pending: list[cf.Future] = []
 
-    def draw(self, function, frame: pd.DataFrame, stem: str, **kwargs: Any) -> list[Path]:
-        """``function(frame, directory, stem=stem, **kwargs)`` here or on a worker; its paths."""
-        if self._pool is None:
+    def draw(self, function, frame: pd.DataFrame, stem: str, *, later: _Later | None = None,
+             **kwargs: Any) -> list[Path]:
+        """``function(frame, directory, stem=stem, **kwargs)`` here or on a worker; its paths.
+        ``later``: one more argument, computed here after the figure's tasks started when
+        they are the first ones (else before)."""
+        if not self._workers:
+            if later is not None:
+                kwargs[later.name] = later.value()
             return function(frame, self.directory, stem=stem, **kwargs)
-        for fmt in FORMATS:
-            self._pending.append(self._pool.submit(function, frame, self.directory, stem=stem,
-                                                   formats=(fmt,), **kwargs))
+        deferred = (later is not None and self._pool is None and sys.platform == "linux"
+                    and later.nbytes <= _PIPE_BYTES - 4096)
+        if later is not None and not deferred:
+            kwargs[later.name] = later.value()
+        pipes = [os.pipe() for _ in FORMATS] if deferred else []
+        submitted = 0
+        try:
+            if self._pool is None:
+                self._pool = cf.ProcessPoolExecutor(
+                    self._workers, mp_context=multiprocessing.get_context("fork"),
+                    initializer=_close_fds, initargs=([w for _, w in pipes],))
+            for i, fmt in enumerate(FORMATS):
+                extra = {later.name: _Received(pipes[i][0], later.shape)} if deferred else {}
+                # the fork context starts every worker in the first submit: the pipes exist
+                self._pending.append(self._pool.submit(function, frame, self.directory, stem=stem,
+                                                       formats=(fmt,), **kwargs, **extra))
+                submitted += 1
+        finally:
+            for r, _ in pipes:
+                os.close(r)
+            if pipes and submitted < len(pipes):  # a submit failed: nothing to send
+                for _, w in pipes:
+                    os.close(w)
+                pipes = []
+        if pipes:
+            try:
+                data = memoryview(later.value().tobytes())
+                for _, w in pipes:  # fits into the empty pipe: never waits for the worker
+                    sent = 0
+                    while sent < len(data):
+                        sent += os.write(w, data[sent:])
+            finally:  # on an error the tasks read the end of their pipe and fail
+                for _, w in pipes:
+                    os.close(w)
         return figure_paths(self.directory, stem)
 
     def wait(self) -> None:
@@ -213,6 +314,7 @@ class _Figures:
         if self._pool is not None:
             self._pool.shutdown(wait=True, cancel_futures=True)
             self._pool = None
+        self._workers = 0
 
 
 @contextlib.contextmanager
@@ -239,10 +341,16 @@ def _frozen_heap():
         gc.unfreeze()
 
 
+_DEFAULT_MODEL_NAME = next(name for name, model in COMPROMISE_MODELS.items()
+                           if model == DEFAULT_COST_MODEL)
+
+
 class _Results:
-    """Analyses that more than one section of a report shows, each computed once per
-    report: the MMT-vs-MDT comparison of Experiment A, and the statistics and preference
-    proxy of Experiment B, per MDT method (the sections show them, the findings judge them).
+    """Analyses that more than one section or figure of a report shows, each computed once
+    per report and MDT method: of Experiment A the cost curves under the default cost
+    model, the compromise they predict and the MMT-vs-MDT comparison; of Experiment B the
+    task performance (Table 3), the statistics and the preference proxy (the sections and
+    figures show them, the findings judge them).
     """
 
     def __init__(self, df_a: pd.DataFrame | None, df_b: pd.DataFrame | None) -> None:
@@ -255,10 +363,30 @@ class _Results:
             self._done[key] = compute()
         return self._done[key]
 
+    def curves_a(self, method: str) -> pd.DataFrame:
+        """:func:`cost_curves` of MMT and ``method`` under the default cost model."""
+        return self._once("curves_a", method, lambda: cost_curves(pair_rows(self._df_a, method),
+                                                                   DEFAULT_COST_MODEL))
+
+    def compromise_a(self, method: str) -> pd.DataFrame:
+        """The predicted compromise (:func:`best_limits`) of :meth:`curves_a`."""
+        return self._once("compromise_a", method, lambda: best_limits(self.curves_a(method)))
+
     def comparison_a(self, method: str) -> pd.DataFrame:
         """:func:`method_comparison_a` of MMT vs ``method``."""
-        return self._once("comparison_a", method,
-                          lambda: method_comparison_a(self._df_a, method=method))
+        return self._once("comparison_a", method, lambda: method_comparison_a(
+            self._df_a, method=method, compromise=self.compromise_a(method)))
+
+    def compromise_table_a(self, method: str) -> pd.DataFrame:
+        """:func:`compromise_table` of MMT and ``method``."""
+        return self._once("compromise_table_a", method, lambda: compromise_table(
+            pair_rows(self._df_a, method),
+            predictions={_DEFAULT_MODEL_NAME: self.compromise_a(method)}))
+
+    def performance_b(self, method: str) -> pd.DataFrame:
+        """:func:`task_performance` of MMT and ``method``."""
+        return self._once("performance_b", method,
+                          lambda: task_performance(pair_rows(self._df_b, method)))
 
     def statistics_b(self, method: str) -> pd.DataFrame:
         """:func:`experiment_b_statistics` of MMT vs ``method``."""
@@ -287,10 +415,10 @@ def _section_a(df_a: pd.DataFrame, out: Path, figures: _Figures, results: _Resul
     n_reps = df_a["repetition"].nunique() if "repetition" in df_a else "n/a"
     lines += [f"{len(df_a)} trials, {n_reps} repetitions (simulated subjects); MMT and "
               f"{METHOD_TITLES[method]}.", ""]
-    lines += [_figure(figures.draw(figure_experiment_a, df_a, figure_stem(FIGURE_A, method), method=method), out,
+    summary = summary_a(df_a)
+    lines += [_figure(figures.draw(draw_experiment_a, summary, figure_stem(FIGURE_A, method),
+                                   method=method), out,
                       f"Experiment A, objective counterpart of Fig. 6 ({label})"), ""]
-    summary = group_summary(df_a, EXPERIMENT_A_METRICS,
-                            by=("delay_s", "velocity_m_per_s", "limit_m"))
     rows = []
     for (delay, velocity, limit), group in summary.groupby(
             ["delay_s", "velocity_m_per_s", "limit_m"], sort=True):
@@ -302,7 +430,7 @@ def _section_a(df_a: pd.DataFrame, out: Path, figures: _Figures, results: _Resul
                                   by_metric.at[metric, "sd"] * scale, decimals))
         rows.append(cells)
     lines += _section_methods_a(results, method)
-    lines += _section_compromise(df_a, out, figures, method)
+    lines += _section_compromise(out, figures, results, method)
     lines += [f"### Mean ± SD per delay, target velocity and shift limit ({label})", "",
               markdown_table(["Td [ms]", "velocity [cm/s]", "limit [cm]", "method", "n",
                               *(h for h, _, _ in _A_COLUMNS.values())], rows), ""]
@@ -339,7 +467,8 @@ def _compromise_cells(table: pd.DataFrame, delay: float, names: Sequence[str]) -
             for n in names]
 
 
-def _section_compromise(df_a: pd.DataFrame, out: Path, figures: _Figures, method: str = "mdt") -> list[str]:
+def _section_compromise(out: Path, figures: _Figures, results: _Results,
+                        method: str = "mdt") -> list[str]:
     label = METHOD_LABELS[method]
     lines = [f"### Compromise: predicted best shift limit vs. the paper ({label})", "",
              "Per trial, cost = w_async · max(0, |asynchrony| − θ)/θ + w_dist · |shift at "
@@ -347,7 +476,7 @@ def _section_compromise(df_a: pd.DataFrame, out: Path, figures: _Figures, method
              "θ the detection threshold of a haptic lead (asynchrony > 0) or lag (< 0). "
              "The cost is averaged per (delay, velocity, limit), then over velocities; the "
              "limit with the smallest mean cost is the prediction.", ""]
-    table = compromise_table(df_a)
+    table = results.compromise_table_a(method)
     names = list(COMPROMISE_MODELS)
     rows = [[_ms(r["delay_s"]), _num(r["paper_limit_m"] * 1e2, 0),
              *_compromise_cells(table, r["delay_s"], names)] for _, r in table.iterrows()]
@@ -355,15 +484,16 @@ def _section_compromise(df_a: pd.DataFrame, out: Path, figures: _Figures, method
                               *(f"predicted, {n} [cm]" for n in names)], rows), ""]
     if table[[f"at_largest_limit[{n}]" for n in names]].to_numpy().any():
         lines += [_AT_LARGEST, ""]
-    lines += _cost_curves_lines(df_a)
+    curves = results.curves_a(method)
+    lines += _cost_curves_lines(curves)
     params = model_parameters(DEFAULT_COST_MODEL)
     lines += ["Cost-model constants (default model; the variant changes only the lead "
               "threshold to 0.015 s):", "",
               markdown_table(["name", "value", "unit", "source"],
                              [[r["name"], f"{r['value']:g}", r["unit"], r["source"]]
                               for _, r in params.iterrows()]), ""]
-    lines += [_figure(figures.draw(figure_compromise, df_a, figure_stem(FIGURE_COMPROMISE, method),
-                                   model=DEFAULT_COST_MODEL, method=method),
+    lines += [_figure(figures.draw(draw_compromise, curves, figure_stem(FIGURE_COMPROMISE, method),
+                                   best=results.compromise_a(method), method=method),
                       out, f"Experiment A, perceptual cost vs shift limit ({label})"), ""]
     return lines
 
@@ -372,8 +502,8 @@ _AT_LARGEST = ("≥: the best limit is the largest one run; the cost may still f
                "the prediction is a lower bound (run larger limits with `--limits`).")
 
 
-def _cost_curves_lines(df_a: pd.DataFrame) -> list[str]:
-    curves = cost_curves(df_a, DEFAULT_COST_MODEL)
+def _cost_curves_lines(curves: pd.DataFrame) -> list[str]:
+    """The table of :func:`cost_curves` (default cost model)."""
     return ["Mean cost and its terms (default model; threshold units, velocities weighted "
             "equally):", "",
             markdown_table(["Td [ms]", "limit [cm]", "cost", "asynchrony", "distance",
@@ -400,21 +530,23 @@ def _table3_cell(sim: pd.Series | None, paper: Mapping[str, float] | None, spec)
     return f"{sim_text} ({paper_text})"
 
 
-def _table3_lines(df_b: pd.DataFrame, methods: Sequence[str], title: str) -> list[str]:
-    """Table 3 per delay for ``methods``; the paper's MMT and MDT in parentheses (none for
-    the extension, which the paper did not run)."""
-    table = task_performance(df_b[df_b["method"].isin(methods)])
+def _table3_lines(table: pd.DataFrame, methods: Sequence[str], title: str) -> list[str]:
+    """Table 3 per delay for ``methods`` from their :func:`task_performance`; the paper's
+    MMT and MDT in parentheses (none for the extension, which the paper did not run)."""
     delays = sorted(table["delay_s"].unique())
     headers = ["factor"] + [f"{_ms(d)} ms {METHOD_LABELS[m]}" for d in delays for m in methods]
+    # one row per (delay, method), found by key instead of a pandas mask per cell
+    by_key: dict[tuple[float, str], pd.Series] = {}
+    for _, r in table.iterrows():
+        by_key.setdefault((r["delay_s"], r["method"]), r)
     rows = []
     for spec in _TABLE3_ROWS:
         cells = [spec[0]]
         for delay in delays:
             paper_delay = for_delay(PAPER_TABLE3, delay) or {}
             for method in methods:
-                hit = table[(table["delay_s"] == delay) & (table["method"] == method)]
-                sim = hit.iloc[0] if len(hit) else None
-                cells.append(_table3_cell(sim, paper_delay.get(method), spec))
+                cells.append(_table3_cell(by_key.get((delay, method)), paper_delay.get(method),
+                                          spec))
         rows.append(cells)
     return [title, "", markdown_table(headers, rows), "",
             f"Paper values: {PAPER_SOURCE}. Rounds per delay and method: "
@@ -481,34 +613,45 @@ def _section_b(df_b: pd.DataFrame, out: Path, figures: _Figures, results: _Resul
              + ("" if method == "mdt" else " (the extension)"), ""]
     n_subjects = df_b["subject"].nunique() if "subject" in df_b else "n/a"
     lines += [f"{len(df_b)} rounds, {n_subjects} simulated subjects.", ""]
-    statistics = results.statistics_b(method)
-    lines += [_figure(figures.draw(figure_experiment_b, df_b, figure_stem(FIGURE_B, method),
-                                   statistics=statistics, method=method),
+    performance = results.performance_b(method)
+    # the figure first: its workers build it while the statistics (and the import of
+    # scipy.stats) are computed here
+    p_values = _Later("p_values", (len(B_PANEL_METRICS), len(performance["delay_s"].unique())),
+                      lambda: experiment_b_p_values(performance, results.statistics_b(method)))
+    lines += [_figure(figures.draw(draw_experiment_b, performance, figure_stem(FIGURE_B, method),
+                                   later=p_values, method=method),
                       out, f"Experiment B, counterpart of Table 3 ({label})"), ""]
-    lines += _table3_lines(df_b, methods, "### Task performance: simulation (paper's Table 3 in "
+    statistics = results.statistics_b(method)
+    lines += _table3_lines(performance, methods, "### Task performance: simulation (paper's Table 3 in "
                                           "parentheses)" + ("" if method == "mdt" else f", {label}"))
     lines += _statistics_lines(statistics, methods, f"### Statistics per delay (MMT vs {label})")
-    lines += _section_both_tests(df_b, method)
+    lines += _section_both_tests(df_b, statistics, method)
     lines += _proxy_lines(results, method, f"### Preference: paper's Table 2 and a simulated PROXY ({label})")
     return lines
 
 
-def _section_both_tests(df_b: pd.DataFrame, method: str = "mdt") -> list[str]:
-    """p-values of both of the paper's tests for every Table-3 metric (robustness)."""
+def _section_both_tests(df_b: pd.DataFrame, statistics: pd.DataFrame,
+                        method: str = "mdt") -> list[str]:
+    """p-values of both of the paper's tests for every Table-3 metric (robustness);
+    ``statistics``: the report's :func:`experiment_b_statistics` of the pair, which has
+    the paper's test of each metric already, so only the other test is run here."""
     metrics = [m for m in _METRIC_LABELS if m in df_b.columns]
     if not metrics:
         return []
     methods = ("mmt", method)
     rows_b = df_b[df_b["method"].isin(methods)]
-    t_test = compare_methods(rows_b, {m: "ttest" for m in metrics}, methods=methods)
-    rank = compare_methods(rows_b, {m: "ranksums" for m in metrics}, methods=methods)
+    other = {m: "ranksums" if EXPERIMENT_B_TESTS[m] == "ttest" else "ttest" for m in metrics}
+    extra = compare_methods(rows_b, other, methods=methods)
+    # p-value by (metric, test, delay), the first row of each, instead of a pandas mask per cell
+    found: dict[tuple[str, str, float], float] = {}
+    for frame in (statistics, extra):
+        for key, p in zip(zip(frame["metric"], frame["test"], frame["delay_s"]), frame["p_value"]):
+            found.setdefault(key, float(p))
     rows = []
     for delay in sorted(rows_b["delay_s"].unique()):
         cells = [_ms(delay)]
         for metric in metrics:
-            pick = [frame[(frame["metric"] == metric) & (frame["delay_s"] == delay)]
-                    for frame in (t_test, rank)]
-            p_t, p_w = (float(f["p_value"].iloc[0]) if len(f) else math.nan for f in pick)
+            p_t, p_w = (found.get((metric, test, delay), math.nan) for test in ("ttest", "ranksums"))
             cells.append(f"{format_p(p_t)} / {format_p(p_w)}")
         rows.append(cells)
     return ["### Both tests for every metric", "",
@@ -523,7 +666,9 @@ def _findings_table(df_a: pd.DataFrame | None, df_b: pd.DataFrame | None, result
     items = findings(df_a, df_b, method=method,
                      comparison_a=None if df_a is None else results.comparison_a(method),
                      statistics_b=None if df_b is None else results.statistics_b(method),
-                     proxy_b=None if df_b is None else results.proxy_b(method))
+                     proxy_b=None if df_b is None else results.proxy_b(method),
+                     compromise_a=None if df_a is None else results.compromise_a(method),
+                     performance_b=None if df_b is None else results.performance_b(method))
     return markdown_table(["claim", "paper", "simulation", "verdict"],
                           [[item["claim"], item["paper"], item["simulation"], item["verdict"]]
                            for item in items])
@@ -566,7 +711,7 @@ def _section_extension(df_a: pd.DataFrame | None, df_b: pd.DataFrame | None, out
                                   *(h for h, _, _ in _A_COLUMNS.values())],
                                  _methods_a_rows(comparison)), ""]
         names = list(COMPROMISE_MODELS)
-        tables = {m: compromise_table(pair_rows(df_a, m)) for m in (paper, ext)}
+        tables = {m: results.compromise_table_a(m) for m in (paper, ext)}
         delays = sorted(set(tables[paper]["delay_s"]) | set(tables[ext]["delay_s"]))
         rows = []
         for delay in delays:
@@ -580,23 +725,28 @@ def _section_extension(df_a: pd.DataFrame | None, df_b: pd.DataFrame | None, out
                                   *(f"{le} predicted, {n} [cm]" for n in names)], rows), ""]
         if any(t[[f"at_largest_limit[{n}]" for n in names]].to_numpy().any() for t in tables.values()):
             lines += [_AT_LARGEST, ""]
-        ext_a = pair_rows(df_a, ext)
-        lines += [f"{le}: " + _cost_curves_lines(ext_a)[0], *_cost_curves_lines(ext_a)[1:]]
-        lines += [_figure(figures.draw(figure_experiment_a, ext_a, figure_stem(FIGURE_A, ext), method=ext), out,
+        ext_curves = _cost_curves_lines(results.curves_a(ext))
+        lines += [f"{le}: " + ext_curves[0], *ext_curves[1:]]
+        lines += [_figure(figures.draw(draw_experiment_a, summary_a(pair_rows(df_a, ext)),
+                                       figure_stem(FIGURE_A, ext), method=ext), out,
                           f"Experiment A, objective counterpart of Fig. 6 ({le})"), "",
-                  _figure(figures.draw(figure_compromise, ext_a, figure_stem(FIGURE_COMPROMISE, ext),
-                                       model=DEFAULT_COST_MODEL, method=ext),
+                  _figure(figures.draw(draw_compromise, results.curves_a(ext),
+                                       figure_stem(FIGURE_COMPROMISE, ext),
+                                       best=results.compromise_a(ext), method=ext),
                           out, f"Experiment A, perceptual cost vs shift limit ({le})"), ""]
     if df_b is not None:
-        lines += _table3_lines(df_b, METHOD_ORDER,
+        lines += _table3_lines(task_performance(df_b[df_b["method"].isin(METHOD_ORDER)]),
+                               METHOD_ORDER,
                                f"### Experiment B: Table 3 with {le} (paper's values in parentheses)")
         lines += _statistics_lines(results.statistics_b(ext), ("mmt", ext),
                                    f"### Experiment B statistics: MMT vs {le} (the paper's comparison)")
         lines += _statistics_lines(experiment_b_statistics(df_b, methods=(paper, ext)), (paper, ext),
                                    f"### Experiment B statistics: {lp} vs {le} (what the extension changes)")
-        ext_b = pair_rows(df_b, ext)
-        lines += [_figure(figures.draw(figure_experiment_b, ext_b, figure_stem(FIGURE_B, ext),
-                                       statistics=results.statistics_b(ext), method=ext),
+        lines += [_figure(figures.draw(draw_experiment_b, results.performance_b(ext),
+                                       figure_stem(FIGURE_B, ext),
+                                       p_values=experiment_b_p_values(results.performance_b(ext),
+                                                                      results.statistics_b(ext)),
+                                       method=ext),
                           out, f"Experiment B, counterpart of Table 3 ({le})"), ""]
         lines += _proxy_lines(results, ext, f"### Experiment B: preference PROXY, MMT vs {le}")
     lines += [f"### The paper's claims with {le} in place of {lp}", "",

@@ -134,3 +134,35 @@ def test_bind_conflict_names_the_address(pair):
     host, port = top.address
     with pytest.raises(OSError, match=f"cannot bind UDP socket to {host}:{port}"):
         UdpEndpoint(f"{host}:{port}", KEY, "op")
+
+
+def test_peer_data_path_refuses_and_counts_like_the_general_path(pair, raw_peer):
+    """``poll(session=, addr=)``: DATA of the peer session from its address comes back as rows,
+    recorded and counted at once; a replay or a forged tag on that path is refused with the
+    general path's reason; other kinds, other sessions and other addresses come back as
+    Received, uncommitted, and after the first of them the rest of the batch too."""
+    op, top = pair
+    raw_peer.send(op.sealer.seal_rows(cmd(0))[0], top.address)  # the session's first datagram opens its window
+    assert wait_until(lambda: top.counters.received == 1, 2.0, lambda: top.poll())
+    sid, src = op.sealer.session_id, raw_peer.address
+    d1, d2 = op.sealer.seal_rows(np.stack([cmd(1), cmd(2)]))[0], op.sealer.seal_rows(cmd(3), flags=P.FLAG_REPEAT)[0]
+    forged = bytearray(op.sealer.seal_rows(cmd(4))[0])
+    forged[-1] ^= 0x80
+    hb, d5 = op.sealer.seal_body(P.Heartbeat(1.0)), op.sealer.seal_rows(cmd(5))[0]
+    for d in (d1, d2, d1, bytes(forged), hb, d5):
+        raw_peer.send(d, top.address)
+    got: list = []
+    assert wait_until(lambda: top.counters.rejected_total == 2 and len(got) == 4, 2.0,
+                      lambda: got.extend(top.poll(commit=False, session=sid, addr=src)))
+    assert [type(g) for g in got] == [np.ndarray, np.ndarray, type(got[2]), type(got[2])]
+    assert np.array_equal(got[0], np.stack([cmd(1), cmd(2)])) and np.array_equal(got[1], cmd(3)[None])
+    assert got[0].flags.writeable and got[0].dtype == np.float64
+    assert top.counters.rejected["replay"] == 1 and top.counters.rejected["bad_tag"] == 1
+    assert "already received" in top.last_errors[-2] and "does not verify" in top.last_errors[-1]
+    assert isinstance(got[2].packet.body, P.Heartbeat) and np.array_equal(got[3].packet.body.rows, cmd(5)[None])
+    assert top.counters.received == 3  # the two accepted on the peer's path, not the two returned uncommitted
+    assert top.opener.highest(sid) == op.sealer.counter - 4  # d2's: the heartbeat and d5 are not recorded
+    # the same session from another address, and another session: the general path
+    raw_peer.send(op.sealer.seal_rows(cmd(6))[0], top.address)
+    assert wait_until(lambda: len(got) == 5, 2.0, lambda: got.extend(top.poll(commit=False, session=sid, addr=("127.0.0.1", 9))))
+    assert not isinstance(got[4], np.ndarray) and top.counters.received == 3

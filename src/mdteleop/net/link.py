@@ -39,7 +39,6 @@ import numpy as np
 from mdteleop.core.messages import MSG_LEN
 from mdteleop.net.protocol import (
     CAP_ALL,
-    DATA,
     MAX_INFO_BLOB,
     MAX_SESSION_BLOB,
     NONCE_BYTES,
@@ -140,6 +139,7 @@ _NO_ARMS: tuple = ()  # ... and Inbox.arms
 # the runtimes pass rows to compiled ticks, and a read-only array is another numba type, which
 # would compile a second version of the tick inside the loop (seconds) at the first empty tick.
 _NO_ROWS = np.zeros((0, MSG_LEN))
+_NDARRAY = np.ndarray
 
 
 class LinkState(enum.Enum):
@@ -362,23 +362,20 @@ class Link:
         arms: list[Arm] | tuple = _NO_ARMS
         rtt = None
         if self.state is not _CLOSED:
-            handle = self._handle
-            accept = self.endpoint.accept
             p = self._peer
-            for r in self.endpoint.poll(commit=False):
-                pkt = r.packet
-                if pkt.kind == DATA and p is not None and pkt.session_id == p.session and r.addr == p.addr:
-                    # the control stream (a datagram or more a tick): the checks the general path
-                    # (_handle) makes for DATA on the validated path, without those for other kinds
-                    if not accept(r):
-                        continue
+            if p is None:
+                got_all = self.endpoint.poll(commit=False)
+            else:  # its DATA comes back as rows, accepted (recorded and counted) by the endpoint
+                got_all = self.endpoint.poll(commit=False, session=p.session, addr=p.addr)
+            for got in got_all:
+                if type(got) is _NDARRAY:
+                    # the control stream: DATA of the peer session from its validated address
                     p.last_heard_s = now
                     if self.state is _PEER_LOST:
                         self._heard(p, now)
                     p.confirmed = True
-                    got = pkt.body.rows
                 else:
-                    got = handle(r, now)
+                    got = self._handle(got, now)
                     p = self._peer  # a handshake, BYE or path change may have replaced it
                     if got is None:
                         continue

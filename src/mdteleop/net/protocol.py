@@ -60,6 +60,8 @@ HEADER = struct.Struct("<2sBBBBHIQ")  # magic, version, kind, flags, role, reser
 HEADER_LEN = HEADER.size  # 20
 _HEADER_UNPACK_FROM = HEADER.unpack_from
 _HEADER_PACK_INTO = HEADER.pack_into
+_DATA_HEAD = struct.Struct("<QIQ")  # the header as (bytes 0..7 as one u64, session id, counter): Opener.open_data
+_DATA_HEAD_UNPACK_FROM = _DATA_HEAD.unpack_from
 NONCE_OFFSET = 8  # header[8:20] (session id || counter) is the 12-byte AEAD nonce
 TAG_LEN = 16
 OVERHEAD = HEADER_LEN + TAG_LEN  # 36
@@ -1081,6 +1083,15 @@ class Opener:
         self._max_sessions = max_sessions
         self._sessions: dict[int, _Session] = {}
         self._use = 0
+        self._decrypt = self._aead.decrypt
+        # open_data: header bytes 0..7 of a DATA datagram of the peer (with or without
+        # FLAG_REPEAT) as one u64, so that one comparison checks magic, version, kind, flags,
+        # role and the reserved field; and the views of the receive buffer it reads
+        self._data_h0 = tuple(_DATA_HEAD.unpack(HEADER.pack(MAGIC, PROTOCOL_VERSION, DATA, f, self.peer_role, 0, 0, 0))[0]
+                              for f in (0, FLAG_REPEAT))
+        self._rx_buf: memoryview | None = None
+        self._rx_ct: dict[int, memoryview] = {}
+        self._rx_nonce = self._rx_aad = None
 
     def open(self, datagram: bytes, *, commit: bool = True) -> Packet:
         """The accepted :class:`Packet`; :class:`DecodeError` for anything refused (state unchanged then).
@@ -1095,6 +1106,47 @@ class Opener:
             raise
         except Exception as e:  # defence in depth: the contract is DecodeError only
             raise DecodeError("malformed", f"malformed datagram ({type(e).__name__}: {e})") from None
+
+    def open_data(self, buf: memoryview, n: int, session: int) -> np.ndarray | None:
+        """The rows of the DATA datagram ``buf[:n]`` of sender session ``session``, accepted and
+        recorded in its replay window: the control stream's path, with no :class:`Packet` or
+        :class:`Data` object. None when the datagram is anything else (another kind, session,
+        version, flags or size, or a session not yet in a window: the first datagram of a
+        session is a handshake); then :meth:`open` decides. :class:`DecodeError` when it is
+        refused, with the reasons and messages of :meth:`open` (state unchanged then).
+
+        ``buf`` is a view of the caller's receive buffer, the same one every call: the views of
+        it that the AEAD reads are made once (per datagram length, at most :data:`MAX_DATAGRAM`).
+        The checks are those of :meth:`open` followed by :meth:`commit`, in the same order."""
+        h0, s, counter = _DATA_HEAD_UNPACK_FROM(buf, 0)
+        if s != session or (h0 != self._data_h0[0] and h0 != self._data_h0[1]) or not OVERHEAD <= n <= MAX_DATAGRAM:
+            return None
+        sess = self._sessions.get(s)
+        if sess is None:
+            return None
+        w = sess.window
+        if counter <= w.highest:
+            why = w.check(counter)
+            if why is not None:
+                raise DecodeError("replay", f"session {s:08x}: {why}")
+        if buf is not self._rx_buf:
+            self._rx_buf, self._rx_ct = buf, {}
+            self._rx_nonce, self._rx_aad = buf[NONCE_OFFSET:HEADER_LEN], buf[:HEADER_LEN]
+        ct = self._rx_ct.get(n)
+        if ct is None:
+            ct = self._rx_ct[n] = buf[HEADER_LEN:n]
+        try:
+            rows = decode_rows(self._decrypt(self._rx_nonce, ct, self._rx_aad))
+        except InvalidTag:
+            raise _bad_tag(DATA, s, counter) from None
+        except DecodeError:
+            raise
+        except Exception as e:  # defence in depth, as in open()
+            raise DecodeError("malformed", f"malformed datagram ({type(e).__name__}: {e})") from None
+        w.commit(counter)
+        self._use += 1
+        sess.last_used = self._use
+        return rows
 
     def commit(self, pkt: Packet) -> str | None:
         """Record a verified packet's counter in its session's window; None when it was new, else
@@ -1150,8 +1202,7 @@ class Opener:
         try:
             payload = self._aead.decrypt(data[NONCE_OFFSET:HEADER_LEN], data[HEADER_LEN:], data[:HEADER_LEN])
         except InvalidTag:
-            raise DecodeError("bad_tag", f"authentication tag of {KIND_NAMES[kind]} datagram (session {session:08x}, "
-                              f"counter {counter}) does not verify") from None
+            raise _bad_tag(kind, session, counter) from None
         body = Data(decode_rows(payload)) if kind == DATA else decode_body(kind, payload)
         if commit:
             self._commit(session, counter)
@@ -1201,6 +1252,11 @@ class Opener:
     def window_state(self) -> dict[int, tuple[int, int, bool]]:
         """Snapshot {session id: (highest counter, bitmap, pinned)} for tests and diagnostics."""
         return {k: (*s.window.state(), s.pinned) for k, s in self._sessions.items()}
+
+
+def _bad_tag(kind: int, session: int, counter: int) -> DecodeError:
+    return DecodeError("bad_tag", f"authentication tag of {KIND_NAMES[kind]} datagram (session {session:08x}, "
+                       f"counter {counter}) does not verify")
 
 
 def nonce_of(datagram: bytes) -> bytes:

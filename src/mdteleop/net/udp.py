@@ -215,44 +215,70 @@ class UdpEndpoint:
 
     # ---- receiving
 
-    def poll(self, max_datagrams: int = 1024, *, commit: bool = True) -> list[Received]:
+    def poll(self, max_datagrams: int = 1024, *, commit: bool = True, session: int | None = None,
+             addr: Address | None = None) -> list:
         """Read every pending datagram (at most ``max_datagrams``) without blocking; returns the accepted ones.
 
         ``commit=False``: the datagrams are verified but neither recorded in the replay window
-        nor counted as received; the caller passes each one it acts on to :meth:`accept`."""
-        out: list[Received] = []
+        nor counted as received; the caller passes each one it acts on to :meth:`accept`.
+
+        ``session`` and ``addr`` (the link's established peer session and its validated
+        address): a DATA datagram of that session from that address is opened by
+        :meth:`~mdteleop.net.protocol.Opener.open_data` (recorded in the window and counted
+        at once, whatever ``commit``) and returned as its rows, a new (n, MSG_LEN) float64
+        array, with no :class:`Received` made: the control stream, a datagram or more every
+        tick. Everything else is returned as :class:`Received`, in arrival order; after the
+        first such, the rest of the call takes that general path too, since acting on it may
+        change the peer (a BYE, a new session, a path migration)."""
+        out: list = []
         buf, view = self._buf, self._view
         recv = self.sock.recvfrom_into
         open_ = self.opener.open
+        open_data = self.opener.open_data
         pending = self._pending.poll
+        counters = self.counters
         more, left = True, max_datagrams
         while more and left > 0:
             left -= 1
             try:
-                n, addr = recv(buf)
+                n, src = recv(buf)
             except (BlockingIOError, InterruptedError):
                 break
             except OSError:
                 # ICMP errors for earlier sends (port unreachable) surface here on some systems
-                self.counters.recv_errors += 1
+                counters.recv_errors += 1
                 continue
             more = bool(pending(0))  # False: this was the last one, the next recvfrom would fail (the usual tick)
+            if len(src) != 2:
+                src = (src[0], src[1])  # IPv6: (host, port, flowinfo, scope id)
+            if src == addr and n <= MAX_DATAGRAM:
+                try:
+                    rows = open_data(view, n, session)
+                except DecodeError as e:
+                    self._reject(e, src)
+                    continue
+                if rows is not None:
+                    counters.received += 1
+                    counters.received_bytes += n
+                    out.append(rows)
+                    continue
+            session = addr = None  # from here on, the general path (see above)
             t = time.perf_counter_ns()
-            if addr[1] == 0:  # no reply can go to port 0: never a peer, whatever it carries
-                self._reject(DecodeError("bad_source", f"datagram from {addr[0]} port 0"))
+            if src[1] == 0:  # no reply can go to port 0: never a peer, whatever it carries
+                self._reject(DecodeError("bad_source", f"datagram from {src[0]} port 0"))
                 continue
             if n > MAX_DATAGRAM:
-                self._reject(DecodeError("too_big", f"datagram of {n} bytes exceeds {MAX_DATAGRAM}"), addr)
+                self._reject(DecodeError("too_big", f"datagram of {n} bytes exceeds {MAX_DATAGRAM}"), src)
                 continue
             try:
                 pkt = open_(view[:n], commit=commit)  # parsed into new objects: the buffer is reused
             except DecodeError as e:
-                self._reject(e, addr)
+                self._reject(e, src)
                 continue
             if commit:
-                self.counters.received += 1
-                self.counters.received_bytes += n
-            out.append(Received(pkt, addr if len(addr) == 2 else (addr[0], addr[1]), t))
+                counters.received += 1
+                counters.received_bytes += n
+            out.append(Received(pkt, src, t))
         return out
 
     def accept(self, r: Received, *, commit: bool = True) -> bool:

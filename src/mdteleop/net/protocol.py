@@ -39,6 +39,7 @@ import os
 import secrets
 import stat
 import struct
+import sys
 import time
 import zlib
 from dataclasses import dataclass, field
@@ -755,10 +756,11 @@ class Data:
 
 
 _F64 = [struct.Struct(f"<{n}d") for n in range(MSG_LEN + 1)]  # n little-endian float64
-_ROW_DTYPE = np.dtype(("<f8", (MSG_LEN,)))  # one message row: np.frombuffer of n rows gives shape (n, MSG_LEN)
+_WIRE_F64 = np.dtype("<f8")  # decoded rows: the wire's byte order (native float64 on little-endian hosts)
+_zeros = np.zeros
 _ROW_BYTES = 8 * MSG_LEN
 _FIELDS_PACK = struct.Struct(f"<{MSG_LEN - 1}d").pack  # a row's fields 1..MSG_LEN-1
-_ROW_HEAD_PACK_INTO = ROW_HEAD.pack_into
+_FIELDS_BYTES = 8 * (MSG_LEN - 1)
 _isfinite = math.isfinite
 _FLOAT64 = np.dtype(np.float64)
 
@@ -774,10 +776,14 @@ def _as_rows(rows: np.ndarray) -> np.ndarray:
     return a
 
 
-def _encode_row_into(buf: bytearray, off: int, vals: list[float], i: int) -> int:
-    """Write the wire form of one row, given as its MSG_LEN Python floats (``row.tolist()``), to
-    ``buf[off:]``; returns where it ends. ``buf`` must hold :data:`MAX_ROW_BYTES` from ``off``
-    (the row is written whole and the next one overwrites the fields it leaves out)."""
+_LITTLE_ENDIAN = sys.byteorder == "little"  # a float64 array's bytes are then the wire's ("<d")
+
+
+def _encode_row_into(buf: bytearray, off: int, vals: list[float], i: int, packed: bytes) -> int:
+    """Write the wire form of one row, given as its MSG_LEN Python floats (``row.tolist()``) and
+    the little-endian bytes of its fields 1..MSG_LEN-1 (``packed``), to ``buf[off:]``; returns
+    where it ends. ``buf`` must hold :data:`MAX_ROW_BYTES` from ``off`` (the row is written
+    whole and the next one overwrites the fields it leaves out)."""
     if not _isfinite(sum(vals)) and not all(map(_isfinite, vals)):  # see decode_rows
         j = next(j for j, v in enumerate(vals) if not math.isfinite(v))
         raise ValueError(f"row {i} field {j} is {vals[j]}: non-finite values are not sent")
@@ -791,9 +797,9 @@ def _encode_row_into(buf: bytearray, off: int, vals: list[float], i: int) -> int
     # they are the trailing zero bytes of the packed fields, rounded up to whole fields (a
     # non-zero field keeps all its bytes); -0.0 has its sign bit set and is kept. One C call
     # instead of a Python loop over (typically six) fields.
-    packed = _FIELDS_PACK(*vals[1:])
     n = max(F_T_SEND, (len(packed.rstrip(b"\0")) + 7) >> 3)  # fields 1..n; seq and t_send always
-    _ROW_HEAD_PACK_INTO(buf, off, int(t), n)
+    buf[off] = int(t)  # ROW_HEAD: type, field count (two item stores cost less than a struct call)
+    buf[off + 1] = n
     buf[off + 2 : off + MAX_ROW_BYTES] = packed  # same length: no resize; fields past n are overwritten or cut
     return off + 2 + 8 * n
 
@@ -808,8 +814,13 @@ def _encode_rows_into(buf: bytearray, rows: np.ndarray) -> int:
         raise ValueError(f"{n} rows per datagram not in 1..{MAX_ROWS}")
     buf[0] = n
     off = 1
+    # the rows' bytes in one call, each row's fields 1.. sliced from them (no float objects
+    # packed again); the Python floats only for the checks
+    raw = (a if _LITTLE_ENDIAN else a.astype("<f8")).tobytes()
+    o = 8
     for i, v in enumerate(a.tolist()):
-        off = _encode_row_into(buf, off, v, i)
+        off = _encode_row_into(buf, off, v, i, raw[o : o + _FIELDS_BYTES])
+        o += _ROW_BYTES
     if off > MAX_PAYLOAD:
         raise ValueError(f"DATA payload of {off} bytes exceeds {MAX_PAYLOAD}; split the rows")
     return off
@@ -818,7 +829,7 @@ def _encode_rows_into(buf: bytearray, rows: np.ndarray) -> int:
 def _encode_row(vals: list[float], i: int) -> bytes:
     """Wire form of one row (:func:`_encode_row_into`) as bytes."""
     buf = bytearray(MAX_ROW_BYTES)
-    return bytes(buf[: _encode_row_into(buf, 0, vals, i)])
+    return bytes(buf[: _encode_row_into(buf, 0, vals, i, _FIELDS_PACK(*vals[1:]))])
 
 
 def encode_rows(rows: np.ndarray) -> bytes:
@@ -861,10 +872,11 @@ def decode_rows(payload: bytes) -> np.ndarray:
     n_rows = payload[0]
     if not 1 <= n_rows <= MAX_ROWS:
         raise _malformed(f"DATA: row count {n_rows} not in 1..{MAX_ROWS}")
-    # The rows are packed into a zeroed bytearray (fields the encoder dropped are +0.0, the
-    # all-zero bit pattern) and viewed as float64: one C call per row instead of numpy item
-    # assignments, which cost more than the decoding itself.
-    out = bytearray(n_rows * _ROW_BYTES)
+    # The rows are packed straight into a zeroed float64 array through its buffer (fields the
+    # encoder dropped are +0.0, the all-zero bit pattern): one C call per row instead of numpy
+    # item assignments, which cost more than the decoding itself, and no bytearray viewed as
+    # an array afterwards (np.frombuffer costs more than np.zeros).
+    out = _zeros((n_rows, MSG_LEN), _WIRE_F64)
     off = 1
     for i in range(n_rows):
         if off + 2 > size:
@@ -892,7 +904,7 @@ def decode_rows(payload: bytes) -> np.ndarray:
         off = end
     if off != size:
         raise _malformed(f"DATA: {size - off} trailing bytes")
-    return np.frombuffer(out, dtype=_ROW_DTYPE)
+    return out
 
 
 BODY_CLASSES: dict[int, type] = {

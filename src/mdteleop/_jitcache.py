@@ -22,7 +22,8 @@ COMPILED = ("core", "stations", "sim")  # the subpackages whose functions numba 
 # ... and the modules elsewhere that hold compiled functions (the MuJoCo remote side; the real-time
 # runtime's compiled ticks, which inline station and simulator kernels, and rt.common.limit_force):
 # keyed by file, so that editing the rest of rt/ does not recompile everything
-COMPILED_MODULES = ("rt/common.py", "rt/optick.py", "rt/toptick.py", "mujoco/control.py", "mujoco/world.py")
+COMPILED_MODULES = ("rt/common.py", "rt/optick.py", "rt/toptick.py", "mujoco/control.py", "mujoco/world.py",
+                    "net/rowcodec.py")
 
 
 def configure() -> None:

@@ -472,3 +472,18 @@ def test_decoded_rows_are_new_writable_float64_arrays():
     assert a.shape == (2, MSG_LEN) and a.dtype == np.float64 and a.flags.writeable
     a[0, 1] = -1.0  # a caller may change what it received; a second decode is not affected
     assert b[0, 1] == sample_rows()[0, 1] and not np.shares_memory(a, b)
+
+
+def test_encoder_takes_rows_of_any_layout_and_read_only_ones():
+    """The compiled encoder has a version for contiguous and strided, writable and read-only
+    rows (compiled at import: none is compiled inside a control loop); each encodes the same bytes."""
+    rows = sample_rows()
+    want = P.encode_rows(rows)
+    ro = rows.copy()
+    ro.flags.writeable = False
+    wide = np.zeros((len(rows), 2 * MSG_LEN))
+    wide[:, ::2] = rows
+    for a in (ro, np.asfortranarray(rows), wide[:, ::2]):
+        assert P.encode_rows(a) == want
+    from mdteleop.net.rowcodec import encode_rows_kernel
+    assert len(encode_rows_kernel.signatures) == 2 and not encode_rows_kernel._can_compile

@@ -39,7 +39,6 @@ import os
 import secrets
 import stat
 import struct
-import sys
 import time
 import zlib
 from dataclasses import dataclass, field
@@ -53,7 +52,9 @@ from cryptography.hazmat.primitives.ciphers.aead import AESGCM, ChaCha20Poly1305
 from cryptography.hazmat.primitives.kdf.hkdf import HKDF
 
 from mdteleop import __version__
-from mdteleop.core.messages import F_SEQ, F_T_SEND, F_TYPE, MESSAGE_CLASSES, MSG_LEN
+from mdteleop.core.messages import MESSAGE_CLASSES, MSG_LEN
+from mdteleop.net.rowcodec import ERR_NON_FINITE, ERR_TYPE
+from mdteleop.net.rowcodec import encode_rows_kernel as _encode_kernel
 
 # ---------------------------------------------------------------------------------------
 # constants
@@ -759,8 +760,6 @@ _F64 = [struct.Struct(f"<{n}d") for n in range(MSG_LEN + 1)]  # n little-endian 
 _WIRE_F64 = np.dtype("<f8")  # decoded rows: the wire's byte order (native float64 on little-endian hosts)
 _zeros = np.zeros
 _ROW_BYTES = 8 * MSG_LEN
-_FIELDS_PACK = struct.Struct(f"<{MSG_LEN - 1}d").pack  # a row's fields 1..MSG_LEN-1
-_FIELDS_BYTES = 8 * (MSG_LEN - 1)
 _isfinite = math.isfinite
 _FLOAT64 = np.dtype(np.float64)
 
@@ -776,60 +775,42 @@ def _as_rows(rows: np.ndarray) -> np.ndarray:
     return a
 
 
-_LITTLE_ENDIAN = sys.byteorder == "little"  # a float64 array's bytes are then the wire's ("<d")
+def _row_error(a: np.ndarray, err: int, first: int = 0) -> ValueError:
+    """The one-line error of :func:`~mdteleop.net.rowcodec.encode_rows_kernel`'s code ``err``
+    (positive) for rows ``a`` (``first``: the index of ``a[0]`` among the caller's rows)."""
+    code, at = err % 4, err // 4
+    i, j = divmod(at, MSG_LEN)
+    if code == ERR_NON_FINITE:
+        return ValueError(f"row {first + i} field {j} is {float(a[i, j])}: non-finite values are not sent")
+    if code == ERR_TYPE:
+        return ValueError(f"row {first + i} has unknown message type {float(a[i, 0])}")
+    return ValueError(f"row {first + i} sequence number {float(a[i, 1])} is not an integer in 0..2^53")
 
 
-def _encode_row_into(buf: bytearray, off: int, vals: list[float], i: int, packed: bytes) -> int:
-    """Write the wire form of one row, given as its MSG_LEN Python floats (``row.tolist()``) and
-    the little-endian bytes of its fields 1..MSG_LEN-1 (``packed``), to ``buf[off:]``; returns
-    where it ends. ``buf`` must hold :data:`MAX_ROW_BYTES` from ``off`` (the row is written
-    whole and the next one overwrites the fields it leaves out)."""
-    if not _isfinite(sum(vals)) and not all(map(_isfinite, vals)):  # see decode_rows
-        j = next(j for j, v in enumerate(vals) if not math.isfinite(v))
-        raise ValueError(f"row {i} field {j} is {vals[j]}: non-finite values are not sent")
-    t = vals[F_TYPE]
-    if t not in MESSAGE_CLASSES:  # an integral float equals (and hashes as) its int key; 1.5 is no key
-        raise ValueError(f"row {i} has unknown message type {t}")
-    seq = vals[F_SEQ]
-    if seq < 0 or seq != int(seq) or seq >= 2**53:
-        raise ValueError(f"row {i} sequence number {seq} is not an integer in 0..2^53")
-    # Trailing fields that are exactly +0.0 are dropped. +0.0 is the all-zero bit pattern, so
-    # they are the trailing zero bytes of the packed fields, rounded up to whole fields (a
-    # non-zero field keeps all its bytes); -0.0 has its sign bit set and is kept. One C call
-    # instead of a Python loop over (typically six) fields.
-    n = max(F_T_SEND, (len(packed.rstrip(b"\0")) + 7) >> 3)  # fields 1..n; seq and t_send always
-    buf[off] = int(t)  # ROW_HEAD: type, field count (two item stores cost less than a struct call)
-    buf[off + 1] = n
-    buf[off + 2 : off + MAX_ROW_BYTES] = packed  # same length: no resize; fields past n are overwritten or cut
-    return off + 2 + 8 * n
-
-
-def _encode_rows_into(buf: bytearray, rows: np.ndarray) -> int:
-    """DATA payload of 1..:data:`MAX_ROWS` rows written to ``buf[0:]`` (which must hold
+def _encode_rows_into(buf: np.ndarray, rows: np.ndarray) -> int:
+    """DATA payload of 1..:data:`MAX_ROWS` rows written to ``buf[0:]`` (uint8, which must hold
     ``1 + len(rows) * MAX_ROW_BYTES`` bytes); returns its length. The one DATA encoder
-    (:func:`encode_rows`, and the sealer's reused buffer)."""
+    (:func:`encode_rows`, and the sealer's reused buffer): the compiled kernel
+    :func:`~mdteleop.net.rowcodec.encode_rows_kernel`."""
     a = _as_rows(rows)
     n = a.shape[0]
     if not 1 <= n <= MAX_ROWS:
         raise ValueError(f"{n} rows per datagram not in 1..{MAX_ROWS}")
-    buf[0] = n
-    off = 1
-    # the rows' bytes in one call, each row's fields 1.. sliced from them (no float objects
-    # packed again); the Python floats only for the checks
-    raw = (a if _LITTLE_ENDIAN else a.astype("<f8")).tobytes()
-    o = 8
-    for i, v in enumerate(a.tolist()):
-        off = _encode_row_into(buf, off, v, i, raw[o : o + _FIELDS_BYTES])
-        o += _ROW_BYTES
+    off = _encode_kernel(buf, a)
+    if off < 0:
+        raise _row_error(a, -off)
     if off > MAX_PAYLOAD:
         raise ValueError(f"DATA payload of {off} bytes exceeds {MAX_PAYLOAD}; split the rows")
     return off
 
 
-def _encode_row(vals: list[float], i: int) -> bytes:
-    """Wire form of one row (:func:`_encode_row_into`) as bytes."""
-    buf = bytearray(MAX_ROW_BYTES)
-    return bytes(buf[: _encode_row_into(buf, 0, vals, i, _FIELDS_PACK(*vals[1:]))])
+def _encode_row(a: np.ndarray, i: int) -> bytes:
+    """Wire form of row ``i`` of ``a`` (its head and fields, without the row count) as bytes."""
+    buf = np.empty(1 + MAX_ROW_BYTES, np.uint8)
+    off = _encode_kernel(buf, a[i : i + 1])
+    if off < 0:
+        raise _row_error(a[i : i + 1], -off, i)
+    return buf[1:off].tobytes()
 
 
 def encode_rows(rows: np.ndarray) -> bytes:
@@ -840,8 +821,8 @@ def encode_rows(rows: np.ndarray) -> bytes:
     :func:`split_rows`).
     """
     a = _as_rows(rows)
-    buf = bytearray(1 + max(1, a.shape[0]) * MAX_ROW_BYTES)
-    return bytes(buf[: _encode_rows_into(buf, a)])
+    buf = np.empty(1 + max(1, a.shape[0]) * MAX_ROW_BYTES, np.uint8)
+    return buf[: _encode_rows_into(buf, a)].tobytes()
 
 
 def split_rows(rows: np.ndarray) -> list[bytes]:
@@ -849,7 +830,7 @@ def split_rows(rows: np.ndarray) -> list[bytes]:
     a = _as_rows(rows)
     if len(a) <= MAX_ROWS and len(a) * MAX_ROW_BYTES < MAX_PAYLOAD:  # the usual tick: one datagram, no packing needed
         return [encode_rows(a)] if len(a) else []
-    encoded = [_encode_row(v, i) for i, v in enumerate(a.tolist())]
+    encoded = [_encode_row(a, i) for i in range(len(a))]
     out: list[bytes] = []
     cur: list[bytes] = []
     size = 1
@@ -989,6 +970,7 @@ class Sealer:
         # ciphertext and the whole datagram for each payload length are made once.
         self._dg = bytearray(MAX_DATAGRAM)
         self._pt = bytearray(1 + MAX_ROWS * MAX_ROW_BYTES)  # a DATA payload being encoded (room for MAX_ROWS whole rows)
+        self._pt_u8 = np.frombuffer(self._pt, np.uint8)  # the same bytes, as the compiled encoder writes them
         dg = memoryview(self._dg)
         self._dg_view = dg
         self._nonce_view = dg[NONCE_OFFSET:HEADER_LEN]
@@ -1042,7 +1024,7 @@ class Sealer:
         n_rows = len(rows)
         if not 1 <= n_rows <= MAX_ROWS or n_rows * MAX_ROW_BYTES >= MAX_PAYLOAD:
             return None
-        n = _encode_rows_into(self._pt, rows)
+        n = _encode_rows_into(self._pt_u8, rows)
         views = self._views_of(n)
         return self._seal_into(DATA, views[0], flags, n, views)
 

@@ -474,9 +474,10 @@ def test_decoded_rows_are_new_writable_float64_arrays():
     assert b[0, 1] == sample_rows()[0, 1] and not np.shares_memory(a, b)
 
 
-def test_encoder_takes_rows_of_any_layout_and_read_only_ones():
+def test_compiled_codec_takes_any_rows_and_bytes_and_compiles_nothing_more():
     """The compiled encoder has a version for contiguous and strided, writable and read-only
-    rows (compiled at import: none is compiled inside a control loop); each encodes the same bytes."""
+    rows, the decoder one for any bytes (compiled at import: none is compiled inside a control
+    loop); each encodes the same bytes."""
     rows = sample_rows()
     want = P.encode_rows(rows)
     ro = rows.copy()
@@ -485,5 +486,8 @@ def test_encoder_takes_rows_of_any_layout_and_read_only_ones():
     wide[:, ::2] = rows
     for a in (ro, np.asfortranarray(rows), wide[:, ::2]):
         assert P.encode_rows(a) == want
-    from mdteleop.net.rowcodec import encode_rows_kernel
+    from mdteleop.net.rowcodec import decode_rows_kernel, encode_rows_kernel
     assert len(encode_rows_kernel.signatures) == 2 and not encode_rows_kernel._can_compile
+    for payload in (want, bytearray(want), memoryview(want)):  # the decoder's one version takes any bytes
+        assert np.array_equal(P.decode_rows(payload), rows)
+    assert len(decode_rows_kernel.signatures) == 1 and not decode_rows_kernel._can_compile

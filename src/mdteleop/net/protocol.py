@@ -52,8 +52,18 @@ from cryptography.hazmat.primitives.ciphers.aead import AESGCM, ChaCha20Poly1305
 from cryptography.hazmat.primitives.kdf.hkdf import HKDF
 
 from mdteleop import __version__
-from mdteleop.core.messages import MESSAGE_CLASSES, MSG_LEN
-from mdteleop.net.rowcodec import ERR_NON_FINITE, ERR_TYPE
+from mdteleop.core.messages import MSG_LEN
+from mdteleop.net.rowcodec import (
+    DEC_COUNT,
+    DEC_FIELDS_TRUNCATED,
+    DEC_HEAD_TRUNCATED,
+    DEC_NON_FINITE,
+    DEC_SEQ,
+    DEC_TYPE,
+    ERR_NON_FINITE,
+    ERR_TYPE,
+)
+from mdteleop.net.rowcodec import decode_rows_kernel as _decode_kernel
 from mdteleop.net.rowcodec import encode_rows_kernel as _encode_kernel
 
 # ---------------------------------------------------------------------------------------
@@ -759,6 +769,8 @@ class Data:
 _F64 = [struct.Struct(f"<{n}d") for n in range(MSG_LEN + 1)]  # n little-endian float64
 _WIRE_F64 = np.dtype("<f8")  # decoded rows: the wire's byte order (native float64 on little-endian hosts)
 _zeros = np.zeros
+_frombuffer = np.frombuffer
+_U8 = np.dtype(np.uint8)
 _ROW_BYTES = 8 * MSG_LEN
 _isfinite = math.isfinite
 _FLOAT64 = np.dtype(np.float64)
@@ -846,46 +858,42 @@ def split_rows(rows: np.ndarray) -> list[bytes]:
 
 
 def decode_rows(payload: bytes) -> np.ndarray:
-    """Message rows of a DATA payload, shape (n, MSG_LEN) float64 (a new, writable array); :class:`DecodeError` if malformed."""
+    """Message rows of a DATA payload, shape (n, MSG_LEN) float64 (a new, writable array); :class:`DecodeError` if malformed.
+
+    The compiled kernel :func:`~mdteleop.net.rowcodec.decode_rows_kernel` checks and copies
+    every row in one call (the Python loop it replaces cost about 1 us per row); its error
+    code becomes the one-line message naming the row and field (:func:`_decode_error`)."""
     size = len(payload)
     if size < 1:
         raise _malformed("DATA: empty payload")
     n_rows = payload[0]
     if not 1 <= n_rows <= MAX_ROWS:
         raise _malformed(f"DATA: row count {n_rows} not in 1..{MAX_ROWS}")
-    # The rows are packed straight into a zeroed float64 array through its buffer (fields the
-    # encoder dropped are +0.0, the all-zero bit pattern): one C call per row instead of numpy
-    # item assignments, which cost more than the decoding itself, and no bytearray viewed as
-    # an array afterwards (np.frombuffer costs more than np.zeros).
-    out = _zeros((n_rows, MSG_LEN), _WIRE_F64)
-    off = 1
-    for i in range(n_rows):
-        if off + 2 > size:
-            raise _malformed(f"DATA: row {i} header truncated at byte {size}")
-        t = payload[off]
-        n = payload[off + 1]
-        off += 2
-        if t not in MESSAGE_CLASSES:
-            raise _malformed(f"DATA: row {i} has unknown message type {t}")
-        if not 2 <= n <= MSG_LEN - 1:
-            raise _malformed(f"DATA: row {i} field count {n} not in 2..{MSG_LEN - 1}")
-        end = off + 8 * n
-        if end > size:
-            raise _malformed(f"DATA: row {i} fields truncated at byte {size}")
-        vals = _F64[n].unpack_from(payload, off)
-        # a finite sum means every value is finite (a NaN or an infinity makes it non-finite);
-        # only a non-finite one (or an overflowing sum of finite values) needs the check by value
-        if not _isfinite(sum(vals)) and not all(map(_isfinite, vals)):
-            j = next(j for j, v in enumerate(vals) if not math.isfinite(v)) + 1
-            raise _malformed(f"DATA: row {i} field {j} is non-finite ({vals[j - 1]})")
-        seq = vals[0]
-        if seq < 0 or seq >= 2**53 or seq != math.floor(seq):
-            raise _malformed(f"DATA: row {i} sequence number {seq} is not an integer in 0..2^53")
-        _F64[n + 1].pack_into(out, i * _ROW_BYTES, t, *vals)  # the values as unpacked: bit-exact
-        off = end
-    if off != size:
-        raise _malformed(f"DATA: {size - off} trailing bytes")
+    out = _zeros((n_rows, MSG_LEN), _WIRE_F64)  # fields the encoder dropped are +0.0
+    err = _decode_kernel(_frombuffer(payload, _U8), out)
+    if err:
+        raise _decode_error(payload, -err)
     return out
+
+
+def _decode_error(payload: bytes, err: int) -> DecodeError:
+    """The :class:`DecodeError` of :func:`~mdteleop.net.rowcodec.decode_rows_kernel`'s code ``err`` (positive)."""
+    code, i, j, off = err % 8, (err >> 3) % 16, (err >> 7) % 16, err >> 11
+    size = len(payload)
+    if code == DEC_HEAD_TRUNCATED:
+        return _malformed(f"DATA: row {i} header truncated at byte {size}")
+    if code == DEC_TYPE:
+        return _malformed(f"DATA: row {i} has unknown message type {payload[off]}")
+    if code == DEC_COUNT:
+        return _malformed(f"DATA: row {i} field count {payload[off + 1]} not in 2..{MSG_LEN - 1}")
+    if code == DEC_FIELDS_TRUNCATED:
+        return _malformed(f"DATA: row {i} fields truncated at byte {size}")
+    if code == DEC_NON_FINITE:
+        return _malformed(f"DATA: row {i} field {j} is non-finite ({_F64[1].unpack_from(payload, off)[0]})")
+    if code == DEC_SEQ:
+        seq = _F64[1].unpack_from(payload, off)[0]
+        return _malformed(f"DATA: row {i} sequence number {seq} is not an integer in 0..2^53")
+    return _malformed(f"DATA: {size - off} trailing bytes")
 
 
 BODY_CLASSES: dict[int, type] = {

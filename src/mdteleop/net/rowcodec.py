@@ -1,15 +1,18 @@
-"""The DATA row encoder of :mod:`mdteleop.net.protocol`, compiled (numba).
+"""The DATA row encoder and decoder of :mod:`mdteleop.net.protocol`, compiled (numba).
 
-A station seals its rows every control tick (250 µs at 4 kHz); the encoding in Python cost
-about 1.2 µs per row (the checks and the trailing-zero cut per row), compiled it is one call
-of about 0.2 µs for all rows. :func:`encode_rows_kernel` is the one DATA encoder
+A station seals and opens rows every control tick (250 µs at 4 kHz); in Python each cost
+about 1-1.2 µs per row (the checks, the trailing-zero cut, packing), compiled it is one call
+of about 0.2-0.6 µs for all rows. :func:`encode_rows_kernel` is the one DATA encoder
 (``protocol._encode_rows_into`` calls it and turns its error code into the one-line
-``ValueError``). The wire format is ``docs/protocol.md`` section 3: a row count byte, then
-per row ``type (u8) | n (u8) | n float64`` (fields 1..n, little-endian; trailing fields
-that are exactly +0.0 left out, at least ``seq`` and ``t_send``).
+``ValueError``), :func:`decode_rows_kernel` the one decoder (``protocol.decode_rows``,
+which turns its code into the :class:`~mdteleop.net.protocol.DecodeError`). The wire
+format is ``docs/protocol.md`` section 3: a row count byte, then per row
+``type (u8) | n (u8) | n float64`` (fields 1..n, little-endian; trailing fields that are
+exactly +0.0 left out, at least ``seq`` and ``t_send``).
 
-Both signatures (contiguous writable rows, and rows of any layout) are compiled when the
-module is imported (from the on-disk cache, :mod:`mdteleop._jitcache`), never inside a loop.
+Every signature (the encoder's two: contiguous writable rows, and rows of any layout; the
+decoder's one) is compiled when the module is imported (from the on-disk cache,
+:mod:`mdteleop._jitcache`), never inside a loop.
 """
 
 from __future__ import annotations
@@ -77,3 +80,55 @@ def encode_rows_kernel(buf, rows):
             buf[off + b] = raw[b if _LITTLE else (b & ~7) + 7 - (b & 7)]
         off += 8 * n
     return off
+
+
+# decode_rows_kernel's error codes (what protocol._decode_error names)
+DEC_HEAD_TRUNCATED, DEC_TYPE, DEC_COUNT, DEC_FIELDS_TRUNCATED, DEC_NON_FINITE, DEC_SEQ, DEC_TRAILING = 1, 2, 3, 4, 5, 6, 7
+_DEC_SIGNATURE = types.int64(types.Array(types.uint8, 1, "C", readonly=True), types.Array(types.float64, 2, "C"))
+
+
+@njit(_DEC_SIGNATURE, cache=True)
+def decode_rows_kernel(payload, out):
+    """Decode the rows of the DATA ``payload`` (uint8, the whole payload, its row count byte
+    already checked) into ``out`` (float64, zeroed, shape (row count, MSG_LEN)); returns 0.
+
+    A malformed payload returns ``-(code + 8 * (row + 16 * (field + 16 * offset)))`` instead,
+    ``code`` one of the ``DEC_*`` constants, ``offset`` the byte where the bad row head or
+    field starts (the end of the rows for DEC_TRAILING); ``out`` holds garbage then. The
+    checks, in order per row: head complete, known type, field count in 2..MSG_LEN-1, fields
+    complete, every field finite, sequence number an integer in 0..2^53; then no trailing
+    bytes. Values are copied bit for bit (dropped trailing fields stay +0.0)."""
+    size = payload.shape[0]
+    off = 1
+    for i in range(out.shape[0]):
+        if off + 2 > size:
+            return -(DEC_HEAD_TRUNCATED + 8 * (i + 16 * 16 * off))
+        t = payload[off]
+        n = payload[off + 1]
+        known = False
+        for k in ROW_TYPES:
+            if t == k:
+                known = True
+        if not known:
+            return -(DEC_TYPE + 8 * (i + 16 * 16 * off))
+        if n < F_T_SEND or n > MSG_LEN - 1:
+            return -(DEC_COUNT + 8 * (i + 16 * 16 * off))
+        start = off + 2
+        if start + 8 * n > size:
+            return -(DEC_FIELDS_TRUNCATED + 8 * (i + 16 * 16 * off))
+        vals = np.empty(n, np.float64)
+        raw = vals.view(np.uint8)
+        for b in range(8 * n):
+            raw[b if _LITTLE else (b & ~7) + 7 - (b & 7)] = payload[start + b]
+        for j in range(n):
+            if not math.isfinite(vals[j]):
+                return -(DEC_NON_FINITE + 8 * (i + 16 * (j + 1 + 16 * (start + 8 * j))))
+        seq = vals[0]
+        if seq < 0.0 or seq >= SEQ_LIMIT or seq != math.floor(seq):
+            return -(DEC_SEQ + 8 * (i + 16 * (1 + 16 * start)))
+        out[i, 0] = t
+        out[i, 1 : n + 1] = vals
+        off = start + 8 * n
+    if off != size:
+        return -(DEC_TRAILING + 8 * 16 * 16 * off)
+    return 0

@@ -130,10 +130,8 @@ def test_compatibility_tolerates_rounding_only():
     h = CFG.hello(b"n" * 16)
     assert compatibility(LinkConfig(rate_hz=float(np.nextafter(1000.0, 2000.0))), h) is None  # last-bit difference
     assert compatibility(LinkConfig(rate_hz=1000.1), h) is not None
-    code, text = compatibility(CFG, P.Handshake(1000.0, b"n" * 16, version=4))
-    assert code == P.REASON_VERSION and "peer 4, local 3" in text
-    code, text = compatibility(CFG, P.Handshake(1000.0, b"n" * 16, version=2))
-    assert code == P.REASON_VERSION and "peer 2, local 3" in text
+    code, text = compatibility(CFG, P.Handshake(1000.0, b"n" * 16, version=3))
+    assert code == P.REASON_VERSION and "peer 3, local 2" in text
 
 
 class _WrongDigest(LinkConfig):
@@ -503,72 +501,3 @@ def test_timers_fire_on_time_after_the_deadline_was_computed(endpoints):
     waited = time.monotonic() - t0
     assert FAST["peer_timeout_s"] - 2 * FAST["heartbeat_interval_s"] <= waited < 1.0  # the TOP fell silent at t0
     assert op.state is LinkState.PEER_LOST
-
-
-def _version_2(datagrams, role_opening: str):
-    """The version-2 datagrams among raw ``(bytes, addr)`` ones, opened as a version-2 station of ``role_opening`` would."""
-    o = P.Opener(KEY, role_opening, version=P.LEGACY_VERSION)
-    return [o.open(d) for d, _ in datagrams if d[2] == P.LEGACY_VERSION]
-
-
-def test_a_version_2_initiator_is_refused_with_both_versions(endpoints, raw_peer):
-    """What a version-2 OP sees from this TOP: a version-2 REJECT naming both versions, once per
-    HANDSHAKE datagram (a replayed copy is refused, not answered)."""
-    top = Link(endpoints("top"), CFG, **FAST)
-    old = P.Sealer(KEY, "op", version=P.LEGACY_VERSION)
-    nonce = bytes(range(16))
-    hello = old.seal_body(P.Handshake(1000.0, nonce, SESSION, version=P.LEGACY_VERSION))
-    raw_peer.send(hello, top.endpoint.address)
-    got: list = []
-    events: list = []
-    def step() -> None:
-        events.extend(top.service().events)
-        got.extend(raw_peer.recv_all())
-
-    assert wait_until(lambda: len(got) == 1, 2.0, step)
-    (rej,) = _version_2(got, "op")
-    assert rej.kind == P.REJECT and rej.body.echo == nonce and rej.body.code == P.REASON_VERSION
-    assert rej.body.text == "protocol version mismatch: op 2, top 3"
-    assert [e.kind for e in events] == ["refused"] and "op 2, top 3" in events[0].text
-    assert top.state is LinkState.CONNECTING and top.peer_session is None  # nothing established
-    assert top.endpoint.counters.rejected["version"] == 1
-    time.sleep(FAST["handshake_interval_s"])
-    raw_peer.send(hello, top.endpoint.address)  # the same datagram again
-    assert wait_until(lambda: top.endpoint.counters.rejected["replay"] == 1, 2.0, step)
-    assert len(got) == 1 and top.counters.refused == 1
-
-
-def test_an_unanswered_initiator_offers_version_2_and_takes_its_refusal(endpoints, raw_peer):
-    """A version-2 TOP cannot open version 3 and stays silent: from its second HANDSHAKE on,
-    the OP sends a version-2 copy too, which such a TOP refuses, naming both versions; the OP
-    ends in REJECTED with that reason instead of handshaking forever."""
-    op = Link(endpoints("op", peer=raw_peer.address), CFG, **FAST)
-    got: list = []
-    assert wait_until(lambda: len(_version_2(got, "top")) >= 1, 2.0, lambda: (op.service(), got.extend(raw_peer.recv_all())))
-    assert [d[2] for d, _ in got[:2]] == [P.PROTOCOL_VERSION, P.PROTOCOL_VERSION]  # the first HANDSHAKE alone
-    offer = _version_2(got, "top")[0]
-    assert offer.kind == P.HANDSHAKE and offer.body.version == P.PROTOCOL_VERSION and offer.body.session == SESSION
-    # what a version-2 TOP answers (its compatibility check: the hello's version is not its own)
-    answer = P.Reject(offer.body.nonce, P.REASON_VERSION, "protocol version mismatch: op 3, top 2")
-    old_top = P.Sealer(KEY, "top", version=P.LEGACY_VERSION)
-    raw_peer.send(old_top.seal_body(P.Reject(bytes(16), P.REASON_VERSION, "stale")), op.endpoint.address)  # another nonce
-    raw_peer.send(old_top.seal_body(answer), op.endpoint.address)
-    assert wait_until(lambda: op.state is LinkState.REJECTED, 2.0, op.service)
-    assert op.reject_reason == "peer refused the connection: protocol version mismatch: op 3, top 2"
-    assert op.counters.stale_handshake == 1
-    sent = op.counters.handshakes_sent
-    time.sleep(3 * FAST["handshake_interval_s"])
-    op.service()
-    assert op.counters.handshakes_sent == sent  # a defined end: no more handshakes
-
-
-def test_a_current_responder_ignores_the_version_2_offer(endpoints):
-    """An OP started before its TOP sends version-2 offers too; the TOP ignores them and the
-    session is established as usual."""
-    op, top, pump = connect(endpoints)
-    end = time.monotonic() + 3 * FAST["handshake_interval_s"]
-    while time.monotonic() < end:  # the TOP is not serviced yet: the OP's HANDSHAKEs go unanswered
-        op.service()
-        time.sleep(0.001)
-    assert wait_until(lambda: op.established and top.established, 2.0, pump.step)
-    assert top.counters.version_probes >= 1 and top.counters.refused == 0 and op.state is LinkState.ESTABLISHED

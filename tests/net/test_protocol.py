@@ -258,23 +258,11 @@ def test_wrong_key_role_version_size():
     d[5] = P.ROLE_TOP  # relabelled role: header is authenticated and the key differs
     with pytest.raises(P.DecodeError):
         P.Opener(KEY, "op").open(bytes(d))
-    for old in (1, 2):  # earlier protocol versions
-        d = bytearray(s.seal_body(P.Heartbeat(0.0)))
-        d[2] = old
-        with pytest.raises(P.DecodeError, match=f"version {old} is not supported \\(this build speaks 3\\)") as e:
-            o.open(bytes(d))
-        assert e.value.reason == "version"
-    v2 = P.Sealer(KEY, "op", version=2).seal_body(P.Heartbeat(0.0))  # a genuine version-2 datagram
-    with pytest.raises(P.DecodeError, match="version 2 is not supported") as e:
-        o.open(v2)
-    assert P.Opener(KEY, "top", version=2).open(v2).version == 2  # what the endpoint's version-2 opener reads
-    with pytest.raises(P.DecodeError) as e:  # and a version-3 datagram relabelled version 2 fails its tag there
-        d = bytearray(s.seal_body(P.Heartbeat(0.0)))
-        d[2] = 2
-        P.Opener(KEY, "top", version=2).open(bytes(d))
-    assert e.value.reason == "bad_tag"
-    with pytest.raises(ValueError, match="protocol version 4 is not spoken"):
-        P.Sealer(KEY, "op", version=4)
+    d = bytearray(s.seal_body(P.Heartbeat(0.0)))
+    d[2] = 1  # the previous protocol version
+    with pytest.raises(P.DecodeError, match="version 1 is not supported \\(this build speaks 2\\)") as e:
+        o.open(bytes(d))
+    assert e.value.reason == "version"
     with pytest.raises(P.DecodeError) as e:
         o.open(b"\x00" * (P.MAX_DATAGRAM + 1))
     assert e.value.reason == "too_big"
@@ -309,8 +297,7 @@ def test_nonces_unique_across_restarted_sealers():
 
 
 def test_direction_keys_differ():
-    keys = {P.direction_key(KEY, r, v) for r in ("op", "top") for v in (2, 3)}
-    assert len(keys) == 4  # per direction, and per version: no key is used with two algorithms
+    assert P.direction_key(KEY, "op") != P.direction_key(KEY, "top")
     with pytest.raises(ValueError, match="32 bytes"):
         P.direction_key(b"short", "op")
     with pytest.raises(ValueError, match="role"):

@@ -198,7 +198,6 @@ class LinkCounters:
     path_challenges: int = 0  # PATH_CHALLENGEs sent to a new address
     path_responses: int = 0  # PATH_RESPONSEs sent
     path_migrations: int = 0  # moves to a validated new address
-    version_probes: int = 0  # version-2 HANDSHAKEs of a current initiator (its offer to a version-2 responder): ignored
 
     def as_dict(self) -> dict[str, int]:
         return dict(self.__dict__)
@@ -306,8 +305,6 @@ class Link:
         self._hs_dest: Address | None = endpoint.peer  # where our HANDSHAKE goes; its ACK must come from there
         self._next_hs = float("-inf")
         self._next_hb = float("-inf")
-        self._hs_unanswered = False  # a HANDSHAKE of this attempt went out (the next one comes with a version-2 offer)
-        self._legacy_next_s = float("-inf")  # a version-2 HANDSHAKE is refused at most once per half handshake interval
         self._wake_s = float("-inf")  # when _timers must run next (see there)
         self._events: list[LinkEvent] = []
         self._inbox = Inbox(_NO_ROWS, _NO_FRAMES, _NO_ARMS, _NO_EVENTS)
@@ -345,7 +342,6 @@ class Link:
     def _new_attempt(self) -> None:
         self._nonce = secrets.token_bytes(NONCE_BYTES)
         self._next_hs = float("-inf")
-        self._hs_unanswered = False
         self._wake_s = float("-inf")
 
     def _names(self) -> tuple[str, str]:
@@ -442,14 +438,7 @@ class Link:
             dest = self.endpoint.peer if self._peer is None else self._peer.addr
             if dest is not None and self.initiator:
                 self._hs_dest = dest
-                hello = self.config.hello(self._nonce)
-                self.endpoint.send(hello, dest)
-                if self._hs_unanswered:
-                    # the same HANDSHAKE as protocol version 2 too: a version-2 responder cannot
-                    # open version 3 and would stay silent; it refuses this one with its reason
-                    # (a current responder ignores it)
-                    self.endpoint.send_legacy(hello, dest)
-                self._hs_unanswered = True
+                self.endpoint.send(self.config.hello(self._nonce), dest)
                 self.counters.handshakes_sent += 1
             self._next_hs = now + self.handshake_interval_s
         if state is _ESTABLISHED and p is not None and now >= self._next_hb:
@@ -471,8 +460,6 @@ class Link:
         s = pkt.session_id
         kind = pkt.kind
         p = self._peer
-        if pkt.version != PROTOCOL_VERSION:
-            return self._on_legacy(r, body, now)
         if isinstance(body, HandshakeAck):
             return self._on_ack(r, body, now)
         if isinstance(body, Handshake):
@@ -596,10 +583,8 @@ class Link:
 
     # ---- handshake
 
-    def _refuse(self, session: int, echo: bytes, code: int, text: str, addr: Address, now: float,
-                legacy: bool = False) -> None:
-        """Send a REJECT (``legacy``: as protocol version 2) and tell once per session."""
-        (self.endpoint.send_legacy if legacy else self.endpoint.send)(Reject(echo, code, text), addr)
+    def _refuse(self, session: int, echo: bytes, code: int, text: str, addr: Address, now: float) -> None:
+        self.endpoint.send(Reject(echo, code, text), addr)
         self.counters.refused += 1
         if session not in self._refused_sessions:
             self._refused_sessions.add(session)
@@ -663,49 +648,6 @@ class Link:
                 del pend.nonces[next(iter(pend.nonces))]
             nonce = pend.nonces[addr] = secrets.token_bytes(NONCE_BYTES)
         self.endpoint.send(self.config.ack(nonce, h.nonce, h.digest), addr)
-        return None
-
-    def _on_legacy(self, r: Received, body, now: float) -> None:
-        """A HANDSHAKE or REJECT of protocol version 2 (``docs/protocol.md`` 5.1), never a session.
-
-        Responder: a version-2 initiator's HANDSHAKE is refused with a version-2 REJECT naming
-        both versions (each datagram once, the replay window of the version-2 opener; at most
-        one such REJECT per half handshake interval), so that the old station stops with the
-        reason instead of handshaking forever; a version-2 copy of a current initiator's
-        HANDSHAKE (its offer, see :meth:`_timers`) is ignored. Initiator: a version-2 REJECT
-        echoing the current nonce from the address the HANDSHAKE went to (a version-2 responder
-        refusing our offer) ends in ``REJECTED`` with its reason."""
-        pkt, ep = r.packet, self.endpoint
-        if isinstance(body, Handshake) and not self.initiator and self.state is not LinkState.CLOSED:
-            if body.version == PROTOCOL_VERSION:
-                self.counters.version_probes += 1
-                return None
-            if now < self._legacy_next_s:
-                self.counters.handshakes_ignored += 1
-                return None
-            why = ep.legacy_opener.commit(pkt)
-            if why is not None:
-                ep.refuse(r, "replay", why)
-                return None
-            self._legacy_next_s = now + 0.5 * self.handshake_interval_s
-            code, text = compatibility(self.config, body, *self._names()) or (REASON_VERSION, "protocol version mismatch")
-            ep.refuse(r, "version", f"HANDSHAKE of protocol version {pkt.version} from session {pkt.session_id:08x} "
-                      f"at {r.addr[0]}:{r.addr[1]}: {text}")
-            self.counters.handshakes_answered += 1
-            self._refuse(pkt.session_id, body.nonce, code, text, r.addr, now, legacy=True)
-            return None
-        if (isinstance(body, Reject) and self.initiator and r.addr == self._hs_dest and constant_time_equal(body.echo, self._nonce)
-                and self.state in (LinkState.CONNECTING, LinkState.PEER_LOST)):
-            why = ep.legacy_opener.commit(pkt)
-            if why is not None:
-                ep.refuse(r, "replay", why)
-                return None
-            ep.accept(r, commit=False)  # counted received: acted on
-            self.state = LinkState.REJECTED
-            self.reject_reason = f"peer refused the connection: {_one_line(body.text)}"
-            self._event("rejected", self.reject_reason, now)
-            return None
-        self.counters.stale_handshake += 1
         return None
 
     def _on_ack(self, r: Received, a: HandshakeAck, now: float) -> None:

@@ -1,11 +1,11 @@
 """Wire protocol of the networked runtime: sealed, versioned UDP datagrams.
 
 Every datagram is ``header (20 bytes) || ciphertext || tag (16 bytes)``, sealed with
-AES-256-GCM under a per-direction key derived from a pre-shared 32-byte key; the header is
-the AEAD associated data and its bytes 8..19 (session id and counter) are the 96-bit nonce.
-``docs/protocol.md`` describes the format byte by byte; the summary:
+ChaCha20-Poly1305 under a per-direction key derived from a pre-shared 32-byte key; the
+header is the AEAD associated data and its bytes 8..19 (session id and counter) are the
+96-bit nonce. ``docs/protocol.md`` describes the format byte by byte; the summary:
 
-* Header, little-endian: magic ``b"MD"``, version (3), kind, flags, sender role (1 OP,
+* Header, little-endian: magic ``b"MD"``, version (2), kind, flags, sender role (1 OP,
   2 TOP), reserved (u16, zero), session id (u32, random per :class:`Sealer`), counter (u64,
   starts at the wall clock in ns when the sealer is made, +1 per datagram).
 * Decoding (:class:`Opener`) checks the size, the header, the replay window (read only),
@@ -21,10 +21,6 @@ the AEAD associated data and its bytes 8..19 (session id and counter) are the 96
 * DATA carries 1..:data:`MAX_ROWS` message rows of :mod:`mdteleop.core.messages`, each as
   ``type (u8) | n (u8) | n float64`` (fields 1..n of the row; trailing all-zero fields are
   left out, so rows round-trip bit-exactly). Non-finite values are refused on both ends.
-* Version 2 (ChaCha20-Poly1305, otherwise the same format) is still spoken for one purpose:
-  a station refuses a version-2 peer's HANDSHAKE with a version-2 REJECT naming both
-  versions, and an initiator offers a version-2 HANDSHAKE to a responder that does not
-  answer, so that a version-2 responder's REJECT tells it why (:data:`LEGACY_VERSION`).
 
 Units: times [s] unless a name ends in ``_ns``; sizes [bytes].
 """
@@ -48,7 +44,7 @@ from typing import ClassVar, NamedTuple
 import numpy as np
 from cryptography.exceptions import InvalidTag
 from cryptography.hazmat.primitives import hashes
-from cryptography.hazmat.primitives.ciphers.aead import AESGCM, ChaCha20Poly1305
+from cryptography.hazmat.primitives.ciphers.aead import ChaCha20Poly1305
 from cryptography.hazmat.primitives.kdf.hkdf import HKDF
 
 from mdteleop import __version__
@@ -69,14 +65,7 @@ from mdteleop.net.rowcodec import encode_rows_kernel as _encode_kernel
 # ---------------------------------------------------------------------------------------
 # constants
 
-# 2: negotiated session configuration in the handshake, path validation;
-# 3: AES-256-GCM instead of ChaCha20-Poly1305 (a third of the cost per datagram with AES-NI), own key labels
-PROTOCOL_VERSION = 3
-LEGACY_VERSION = 2  # spoken only to refuse (or be refused by) a peer of that version with the reason
-# the AEAD of each version spoken, and the HKDF label of its direction keys (a key is never
-# used with two algorithms: version 3's keys are derived under their own label)
-_AEADS = {PROTOCOL_VERSION: AESGCM, LEGACY_VERSION: ChaCha20Poly1305}
-_KEY_LABELS = {PROTOCOL_VERSION: b"mdteleop v3 sender ", LEGACY_VERSION: b"mdteleop v1 sender "}
+PROTOCOL_VERSION = 2  # 2: negotiated session configuration in the handshake, path validation
 MAGIC = b"MD"
 
 HEADER = struct.Struct("<2sBBBBHIQ")  # magic, version, kind, flags, role, reserved, session, counter
@@ -304,16 +293,8 @@ def peer_role(role: str | int) -> int:
     return ROLE_TOP if _role_code(role) == ROLE_OP else ROLE_OP
 
 
-def _version(version: int) -> int:
-    if version not in _AEADS:
-        raise ValueError(f"protocol version {version} is not spoken (this build speaks {PROTOCOL_VERSION}, "
-                         f"and {LEGACY_VERSION} to refuse it)")
-    return version
-
-
-def direction_key(psk: bytes, sender_role: str | int, version: int = PROTOCOL_VERSION) -> bytes:
-    """The 32-byte AEAD key for datagrams sent by ``sender_role`` under protocol ``version``
-    (HKDF-SHA256 of the pre-shared key; a label per version, see :data:`_KEY_LABELS`).
+def direction_key(psk: bytes, sender_role: str | int) -> bytes:
+    """The 32-byte AEAD key for datagrams sent by ``sender_role`` (HKDF-SHA256 of the pre-shared key).
 
     Each direction has its own key, so a datagram reflected back to its sender fails the
     tag, and the nonces of the two stations can never collide.
@@ -321,7 +302,7 @@ def direction_key(psk: bytes, sender_role: str | int, version: int = PROTOCOL_VE
     if not isinstance(psk, (bytes, bytearray)) or len(psk) != KEY_LEN:
         raise ValueError(f"pre-shared key must be {KEY_LEN} bytes, got {len(psk) if hasattr(psk, '__len__') else type(psk).__name__}")
     code = _role_code(sender_role)
-    info = _KEY_LABELS[_version(version)] + ROLE_NAMES[code].encode("ascii")
+    info = b"mdteleop v1 sender " + ROLE_NAMES[code].encode("ascii")
     return HKDF(algorithm=hashes.SHA256(), length=KEY_LEN, salt=_KDF_SALT, info=info).derive(bytes(psk))
 
 
@@ -946,7 +927,6 @@ class Packet(NamedTuple):
     counter: int
     body: Body
     size: int  # [bytes] whole datagram
-    version: int = PROTOCOL_VERSION  # LEGACY_VERSION: opened by a version-2 Opener (a handshake to refuse)
 
 
 class Sealer:
@@ -961,11 +941,9 @@ class Sealer:
     gives the full argument.
     """
 
-    def __init__(self, psk: bytes, role: str | int, *, session_id: int | None = None, counter_start: int | None = None,
-                 version: int = PROTOCOL_VERSION) -> None:
+    def __init__(self, psk: bytes, role: str | int, *, session_id: int | None = None, counter_start: int | None = None) -> None:
         self.role = _role_code(role)
-        self.version = _version(version)
-        self._aead = _AEADS[version](direction_key(psk, self.role, version))
+        self._aead = ChaCha20Poly1305(direction_key(psk, self.role))
         self.session_id = secrets.randbits(32) if session_id is None else int(session_id)
         if not 0 <= self.session_id < 2**32:
             raise ValueError(f"session_id {self.session_id} is not a u32")
@@ -1004,7 +982,7 @@ class Sealer:
         c = self.counter
         if c >= 2**64 - 1:
             raise RuntimeError("nonce counter exhausted; make a new Sealer")
-        _HEADER_PACK_INTO(self._dg, 0, MAGIC, self.version, kind, flags, self.role, 0, self.session_id, c)
+        _HEADER_PACK_INTO(self._dg, 0, MAGIC, PROTOCOL_VERSION, kind, flags, self.role, 0, self.session_id, c)
         self.counter = c + 1
         self._encrypt_into(self._nonce_view, payload, self._aad_view, views[1])
         return views[2]
@@ -1094,17 +1072,12 @@ class Opener:
     Keeps one :class:`ReplayWindow` per sender session: at most ``max_sessions`` unpinned
     ones (least recently accepted evicted first) plus any pinned with :meth:`pin` (the link
     pins its established peer, so injected old sessions cannot evict its window).
-    ``version``: the protocol version it opens (:data:`LEGACY_VERSION`: the endpoint's second
-    opener, for the handshakes of a version-2 peer); a datagram of another version is
-    refused (reason ``version``).
     """
 
-    def __init__(self, psk: bytes, role: str | int, *, window: int = REPLAY_WINDOW, max_sessions: int = MAX_SESSIONS,
-                 version: int = PROTOCOL_VERSION) -> None:
+    def __init__(self, psk: bytes, role: str | int, *, window: int = REPLAY_WINDOW, max_sessions: int = MAX_SESSIONS) -> None:
         self.role = _role_code(role)
         self.peer_role = peer_role(self.role)
-        self.version = _version(version)
-        self._aead = _AEADS[version](direction_key(psk, self.peer_role, version))
+        self._aead = ChaCha20Poly1305(direction_key(psk, self.peer_role))
         self._window_size = window
         ReplayWindow(window)  # validates the size
         if max_sessions < 1:
@@ -1116,7 +1089,7 @@ class Opener:
         # open_data: header bytes 0..7 of a DATA datagram of the peer (with or without
         # FLAG_REPEAT) as one u64, so that one comparison checks magic, version, kind, flags,
         # role and the reserved field; and the views of the receive buffer it reads
-        self._data_h0 = tuple(_DATA_HEAD.unpack(HEADER.pack(MAGIC, self.version, DATA, f, self.peer_role, 0, 0, 0))[0]
+        self._data_h0 = tuple(_DATA_HEAD.unpack(HEADER.pack(MAGIC, PROTOCOL_VERSION, DATA, f, self.peer_role, 0, 0, 0))[0]
                               for f in (0, FLAG_REPEAT))
         self._rx_buf: memoryview | None = None
         self._rx_ct: dict[int, memoryview] = {}
@@ -1220,7 +1193,7 @@ class Opener:
         if n < OVERHEAD:
             raise _malformed(f"datagram of {n} bytes is shorter than the {OVERHEAD}-byte header and tag")
         magic, version, kind, flags, role, reserved, session, counter = _HEADER_UNPACK_FROM(data, 0)
-        if (magic != MAGIC or version != self.version or kind not in KIND_NAMES or flags & ~FLAGS_KNOWN
+        if (magic != MAGIC or version != PROTOCOL_VERSION or kind not in KIND_NAMES or flags & ~FLAGS_KNOWN
                 or role != self.peer_role or reserved != 0):
             self._header_error(magic, version, kind, flags, role, reserved)  # raises the first check that fails
         sess = self._sessions.get(session)
@@ -1235,13 +1208,13 @@ class Opener:
         body = Data(decode_rows(payload)) if kind == DATA else decode_body(kind, payload)
         if commit:
             self._commit(session, counter)
-        return Packet(kind, flags, role, session, counter, body, n, version)
+        return Packet(kind, flags, role, session, counter, body, n)
 
     def _header_error(self, magic: bytes, version: int, kind: int, flags: int, role: int, reserved: int) -> None:
         """Raise the :class:`DecodeError` of a header that failed a check (in the order checked)."""
         if magic != MAGIC:
             raise _malformed(f"bad magic {magic!r}")
-        if version != self.version:
+        if version != PROTOCOL_VERSION:
             raise DecodeError("version", f"protocol version {version} is not supported (this build speaks {PROTOCOL_VERSION})")
         if kind not in KIND_NAMES:
             raise _malformed(f"unknown message kind {kind}")

@@ -20,10 +20,7 @@ from typing import NamedTuple
 import numpy as np
 
 from mdteleop.net.protocol import (
-    HANDSHAKE,
-    LEGACY_VERSION,
     MAX_DATAGRAM,
-    REJECT,
     REJECT_REASONS,
     Body,
     DecodeError,
@@ -145,11 +142,6 @@ class UdpEndpoint:
     ) -> None:
         self.sealer = Sealer(psk, role)
         self.opener = Opener(psk, role, window=window)
-        # version 2, for handshakes only: a HANDSHAKE or REJECT of a version-2 peer is opened
-        # (never acted on as a session) so that the link can refuse it, or be refused, with the
-        # reason; a session id and counter of its own, under version 2's own keys
-        self.legacy_sealer = Sealer(psk, role, version=LEGACY_VERSION)
-        self.legacy_opener = Opener(psk, role, window=window, version=LEGACY_VERSION)
         self.role = role
         self.sock = open_udp_socket(parse_hostport(bind, what="bind address"), rcvbuf_bytes=rcvbuf_bytes, sndbuf_bytes=sndbuf_bytes)
         self.peer: Address | None = None if peer is None else self._resolve(parse_hostport(peer, what="peer address"))
@@ -281,30 +273,13 @@ class UdpEndpoint:
             try:
                 pkt = open_(view[:n], commit=commit)  # parsed into new objects: the buffer is reused
             except DecodeError as e:
-                try:
-                    pkt = self._open_legacy(view[:n], e)
-                except DecodeError as refusal:
-                    self._reject(refusal, src)
-                    continue
-                out.append(Received(pkt, src, t))  # uncommitted and not counted: the link refuses it
+                self._reject(e, src)
                 continue
             if commit:
                 counters.received += 1
                 counters.received_bytes += n
             out.append(Received(pkt, src, t))
         return out
-
-    def _open_legacy(self, data: memoryview, e: DecodeError) -> Packet:
-        """A HANDSHAKE or REJECT of protocol version 2 that ``open`` refused (``e``) for its
-        version, opened (verified, not recorded) by the version-2 opener; ``e`` is raised again
-        for anything else, the version-2 opener's refusal (a replay, a bad tag) for such a one."""
-        if e.reason != "version" or data[2] != LEGACY_VERSION or data[3] not in (HANDSHAKE, REJECT):
-            raise e
-        return self.legacy_opener.open(data, commit=False)
-
-    def send_legacy(self, body: Body, addr: Address) -> bool:
-        """Seal ``body`` as protocol version 2 and send it (a REJECT or HANDSHAKE for a version-2 peer)."""
-        return self.send_datagram(self.legacy_sealer.seal_body(body), addr)
 
     def accept(self, r: Received, *, commit: bool = True) -> bool:
         """Act on a datagram :meth:`poll` returned uncommitted: record it in the replay window

@@ -48,7 +48,19 @@ from cryptography.hazmat.primitives.ciphers.aead import ChaCha20Poly1305
 from cryptography.hazmat.primitives.kdf.hkdf import HKDF
 
 from mdteleop import __version__
-from mdteleop.core.messages import F_SEQ, F_T_SEND, F_TYPE, MESSAGE_CLASSES, MSG_LEN
+from mdteleop.core.messages import MSG_LEN
+from mdteleop.net.rowcodec import (
+    DEC_COUNT,
+    DEC_FIELDS_TRUNCATED,
+    DEC_HEAD_TRUNCATED,
+    DEC_NON_FINITE,
+    DEC_SEQ,
+    DEC_TYPE,
+    ERR_NON_FINITE,
+    ERR_TYPE,
+)
+from mdteleop.net.rowcodec import decode_rows_kernel as _decode_kernel
+from mdteleop.net.rowcodec import encode_rows_kernel as _encode_kernel
 
 # ---------------------------------------------------------------------------------------
 # constants
@@ -60,6 +72,8 @@ HEADER = struct.Struct("<2sBBBBHIQ")  # magic, version, kind, flags, role, reser
 HEADER_LEN = HEADER.size  # 20
 _HEADER_UNPACK_FROM = HEADER.unpack_from
 _HEADER_PACK_INTO = HEADER.pack_into
+_DATA_HEAD = struct.Struct("<QIQ")  # the header as (bytes 0..7 as one u64, session id, counter): Opener.open_data
+_DATA_HEAD_UNPACK_FROM = _DATA_HEAD.unpack_from
 NONCE_OFFSET = 8  # header[8:20] (session id || counter) is the 12-byte AEAD nonce
 TAG_LEN = 16
 OVERHEAD = HEADER_LEN + TAG_LEN  # 36
@@ -734,10 +748,11 @@ class Data:
 
 
 _F64 = [struct.Struct(f"<{n}d") for n in range(MSG_LEN + 1)]  # n little-endian float64
-_ROW_DTYPE = np.dtype(("<f8", (MSG_LEN,)))  # one message row: np.frombuffer of n rows gives shape (n, MSG_LEN)
+_WIRE_F64 = np.dtype("<f8")  # decoded rows: the wire's byte order (native float64 on little-endian hosts)
+_zeros = np.zeros
+_frombuffer = np.frombuffer
+_U8 = np.dtype(np.uint8)
 _ROW_BYTES = 8 * MSG_LEN
-_FIELDS_PACK = struct.Struct(f"<{MSG_LEN - 1}d").pack  # a row's fields 1..MSG_LEN-1
-_ROW_HEAD_PACK_INTO = ROW_HEAD.pack_into
 _isfinite = math.isfinite
 _FLOAT64 = np.dtype(np.float64)
 
@@ -753,51 +768,42 @@ def _as_rows(rows: np.ndarray) -> np.ndarray:
     return a
 
 
-def _encode_row_into(buf: bytearray, off: int, vals: list[float], i: int) -> int:
-    """Write the wire form of one row, given as its MSG_LEN Python floats (``row.tolist()``), to
-    ``buf[off:]``; returns where it ends. ``buf`` must hold :data:`MAX_ROW_BYTES` from ``off``
-    (the row is written whole and the next one overwrites the fields it leaves out)."""
-    if not _isfinite(sum(vals)) and not all(map(_isfinite, vals)):  # see decode_rows
-        j = next(j for j, v in enumerate(vals) if not math.isfinite(v))
-        raise ValueError(f"row {i} field {j} is {vals[j]}: non-finite values are not sent")
-    t = vals[F_TYPE]
-    if t not in MESSAGE_CLASSES:  # an integral float equals (and hashes as) its int key; 1.5 is no key
-        raise ValueError(f"row {i} has unknown message type {t}")
-    seq = vals[F_SEQ]
-    if seq < 0 or seq != int(seq) or seq >= 2**53:
-        raise ValueError(f"row {i} sequence number {seq} is not an integer in 0..2^53")
-    # Trailing fields that are exactly +0.0 are dropped. +0.0 is the all-zero bit pattern, so
-    # they are the trailing zero bytes of the packed fields, rounded up to whole fields (a
-    # non-zero field keeps all its bytes); -0.0 has its sign bit set and is kept. One C call
-    # instead of a Python loop over (typically six) fields.
-    packed = _FIELDS_PACK(*vals[1:])
-    n = max(F_T_SEND, (len(packed.rstrip(b"\0")) + 7) >> 3)  # fields 1..n; seq and t_send always
-    _ROW_HEAD_PACK_INTO(buf, off, int(t), n)
-    buf[off + 2 : off + MAX_ROW_BYTES] = packed  # same length: no resize; fields past n are overwritten or cut
-    return off + 2 + 8 * n
+def _row_error(a: np.ndarray, err: int, first: int = 0) -> ValueError:
+    """The one-line error of :func:`~mdteleop.net.rowcodec.encode_rows_kernel`'s code ``err``
+    (positive) for rows ``a`` (``first``: the index of ``a[0]`` among the caller's rows)."""
+    code, at = err % 4, err // 4
+    i, j = divmod(at, MSG_LEN)
+    if code == ERR_NON_FINITE:
+        return ValueError(f"row {first + i} field {j} is {float(a[i, j])}: non-finite values are not sent")
+    if code == ERR_TYPE:
+        return ValueError(f"row {first + i} has unknown message type {float(a[i, 0])}")
+    return ValueError(f"row {first + i} sequence number {float(a[i, 1])} is not an integer in 0..2^53")
 
 
-def _encode_rows_into(buf: bytearray, rows: np.ndarray) -> int:
-    """DATA payload of 1..:data:`MAX_ROWS` rows written to ``buf[0:]`` (which must hold
+def _encode_rows_into(buf: np.ndarray, rows: np.ndarray) -> int:
+    """DATA payload of 1..:data:`MAX_ROWS` rows written to ``buf[0:]`` (uint8, which must hold
     ``1 + len(rows) * MAX_ROW_BYTES`` bytes); returns its length. The one DATA encoder
-    (:func:`encode_rows`, and the sealer's reused buffer)."""
+    (:func:`encode_rows`, and the sealer's reused buffer): the compiled kernel
+    :func:`~mdteleop.net.rowcodec.encode_rows_kernel`."""
     a = _as_rows(rows)
     n = a.shape[0]
     if not 1 <= n <= MAX_ROWS:
         raise ValueError(f"{n} rows per datagram not in 1..{MAX_ROWS}")
-    buf[0] = n
-    off = 1
-    for i, v in enumerate(a.tolist()):
-        off = _encode_row_into(buf, off, v, i)
+    off = _encode_kernel(buf, a)
+    if off < 0:
+        raise _row_error(a, -off)
     if off > MAX_PAYLOAD:
         raise ValueError(f"DATA payload of {off} bytes exceeds {MAX_PAYLOAD}; split the rows")
     return off
 
 
-def _encode_row(vals: list[float], i: int) -> bytes:
-    """Wire form of one row (:func:`_encode_row_into`) as bytes."""
-    buf = bytearray(MAX_ROW_BYTES)
-    return bytes(buf[: _encode_row_into(buf, 0, vals, i)])
+def _encode_row(a: np.ndarray, i: int) -> bytes:
+    """Wire form of row ``i`` of ``a`` (its head and fields, without the row count) as bytes."""
+    buf = np.empty(1 + MAX_ROW_BYTES, np.uint8)
+    off = _encode_kernel(buf, a[i : i + 1])
+    if off < 0:
+        raise _row_error(a[i : i + 1], -off, i)
+    return buf[1:off].tobytes()
 
 
 def encode_rows(rows: np.ndarray) -> bytes:
@@ -808,8 +814,8 @@ def encode_rows(rows: np.ndarray) -> bytes:
     :func:`split_rows`).
     """
     a = _as_rows(rows)
-    buf = bytearray(1 + max(1, a.shape[0]) * MAX_ROW_BYTES)
-    return bytes(buf[: _encode_rows_into(buf, a)])
+    buf = np.empty(1 + max(1, a.shape[0]) * MAX_ROW_BYTES, np.uint8)
+    return buf[: _encode_rows_into(buf, a)].tobytes()
 
 
 def split_rows(rows: np.ndarray) -> list[bytes]:
@@ -817,7 +823,7 @@ def split_rows(rows: np.ndarray) -> list[bytes]:
     a = _as_rows(rows)
     if len(a) <= MAX_ROWS and len(a) * MAX_ROW_BYTES < MAX_PAYLOAD:  # the usual tick: one datagram, no packing needed
         return [encode_rows(a)] if len(a) else []
-    encoded = [_encode_row(v, i) for i, v in enumerate(a.tolist())]
+    encoded = [_encode_row(a, i) for i in range(len(a))]
     out: list[bytes] = []
     cur: list[bytes] = []
     size = 1
@@ -833,45 +839,42 @@ def split_rows(rows: np.ndarray) -> list[bytes]:
 
 
 def decode_rows(payload: bytes) -> np.ndarray:
-    """Message rows of a DATA payload, shape (n, MSG_LEN) float64 (a new, writable array); :class:`DecodeError` if malformed."""
+    """Message rows of a DATA payload, shape (n, MSG_LEN) float64 (a new, writable array); :class:`DecodeError` if malformed.
+
+    The compiled kernel :func:`~mdteleop.net.rowcodec.decode_rows_kernel` checks and copies
+    every row in one call (the Python loop it replaces cost about 1 us per row); its error
+    code becomes the one-line message naming the row and field (:func:`_decode_error`)."""
     size = len(payload)
     if size < 1:
         raise _malformed("DATA: empty payload")
     n_rows = payload[0]
     if not 1 <= n_rows <= MAX_ROWS:
         raise _malformed(f"DATA: row count {n_rows} not in 1..{MAX_ROWS}")
-    # The rows are packed into a zeroed bytearray (fields the encoder dropped are +0.0, the
-    # all-zero bit pattern) and viewed as float64: one C call per row instead of numpy item
-    # assignments, which cost more than the decoding itself.
-    out = bytearray(n_rows * _ROW_BYTES)
-    off = 1
-    for i in range(n_rows):
-        if off + 2 > size:
-            raise _malformed(f"DATA: row {i} header truncated at byte {size}")
-        t = payload[off]
-        n = payload[off + 1]
-        off += 2
-        if t not in MESSAGE_CLASSES:
-            raise _malformed(f"DATA: row {i} has unknown message type {t}")
-        if not 2 <= n <= MSG_LEN - 1:
-            raise _malformed(f"DATA: row {i} field count {n} not in 2..{MSG_LEN - 1}")
-        end = off + 8 * n
-        if end > size:
-            raise _malformed(f"DATA: row {i} fields truncated at byte {size}")
-        vals = _F64[n].unpack_from(payload, off)
-        # a finite sum means every value is finite (a NaN or an infinity makes it non-finite);
-        # only a non-finite one (or an overflowing sum of finite values) needs the check by value
-        if not _isfinite(sum(vals)) and not all(map(_isfinite, vals)):
-            j = next(j for j, v in enumerate(vals) if not math.isfinite(v)) + 1
-            raise _malformed(f"DATA: row {i} field {j} is non-finite ({vals[j - 1]})")
-        seq = vals[0]
-        if seq < 0 or seq >= 2**53 or seq != math.floor(seq):
-            raise _malformed(f"DATA: row {i} sequence number {seq} is not an integer in 0..2^53")
-        _F64[n + 1].pack_into(out, i * _ROW_BYTES, t, *vals)  # the values as unpacked: bit-exact
-        off = end
-    if off != size:
-        raise _malformed(f"DATA: {size - off} trailing bytes")
-    return np.frombuffer(out, dtype=_ROW_DTYPE)
+    out = _zeros((n_rows, MSG_LEN), _WIRE_F64)  # fields the encoder dropped are +0.0
+    err = _decode_kernel(_frombuffer(payload, _U8), out)
+    if err:
+        raise _decode_error(payload, -err)
+    return out
+
+
+def _decode_error(payload: bytes, err: int) -> DecodeError:
+    """The :class:`DecodeError` of :func:`~mdteleop.net.rowcodec.decode_rows_kernel`'s code ``err`` (positive)."""
+    code, i, j, off = err % 8, (err >> 3) % 16, (err >> 7) % 16, err >> 11
+    size = len(payload)
+    if code == DEC_HEAD_TRUNCATED:
+        return _malformed(f"DATA: row {i} header truncated at byte {size}")
+    if code == DEC_TYPE:
+        return _malformed(f"DATA: row {i} has unknown message type {payload[off]}")
+    if code == DEC_COUNT:
+        return _malformed(f"DATA: row {i} field count {payload[off + 1]} not in 2..{MSG_LEN - 1}")
+    if code == DEC_FIELDS_TRUNCATED:
+        return _malformed(f"DATA: row {i} fields truncated at byte {size}")
+    if code == DEC_NON_FINITE:
+        return _malformed(f"DATA: row {i} field {j} is non-finite ({_F64[1].unpack_from(payload, off)[0]})")
+    if code == DEC_SEQ:
+        seq = _F64[1].unpack_from(payload, off)[0]
+        return _malformed(f"DATA: row {i} sequence number {seq} is not an integer in 0..2^53")
+    return _malformed(f"DATA: {size - off} trailing bytes")
 
 
 BODY_CLASSES: dict[int, type] = {
@@ -953,6 +956,7 @@ class Sealer:
         # ciphertext and the whole datagram for each payload length are made once.
         self._dg = bytearray(MAX_DATAGRAM)
         self._pt = bytearray(1 + MAX_ROWS * MAX_ROW_BYTES)  # a DATA payload being encoded (room for MAX_ROWS whole rows)
+        self._pt_u8 = np.frombuffer(self._pt, np.uint8)  # the same bytes, as the compiled encoder writes them
         dg = memoryview(self._dg)
         self._dg_view = dg
         self._nonce_view = dg[NONCE_OFFSET:HEADER_LEN]
@@ -1006,7 +1010,7 @@ class Sealer:
         n_rows = len(rows)
         if not 1 <= n_rows <= MAX_ROWS or n_rows * MAX_ROW_BYTES >= MAX_PAYLOAD:
             return None
-        n = _encode_rows_into(self._pt, rows)
+        n = _encode_rows_into(self._pt_u8, rows)
         views = self._views_of(n)
         return self._seal_into(DATA, views[0], flags, n, views)
 
@@ -1081,6 +1085,15 @@ class Opener:
         self._max_sessions = max_sessions
         self._sessions: dict[int, _Session] = {}
         self._use = 0
+        self._decrypt = self._aead.decrypt
+        # open_data: header bytes 0..7 of a DATA datagram of the peer (with or without
+        # FLAG_REPEAT) as one u64, so that one comparison checks magic, version, kind, flags,
+        # role and the reserved field; and the views of the receive buffer it reads
+        self._data_h0 = tuple(_DATA_HEAD.unpack(HEADER.pack(MAGIC, PROTOCOL_VERSION, DATA, f, self.peer_role, 0, 0, 0))[0]
+                              for f in (0, FLAG_REPEAT))
+        self._rx_buf: memoryview | None = None
+        self._rx_ct: dict[int, memoryview] = {}
+        self._rx_nonce = self._rx_aad = None
 
     def open(self, datagram: bytes, *, commit: bool = True) -> Packet:
         """The accepted :class:`Packet`; :class:`DecodeError` for anything refused (state unchanged then).
@@ -1095,6 +1108,47 @@ class Opener:
             raise
         except Exception as e:  # defence in depth: the contract is DecodeError only
             raise DecodeError("malformed", f"malformed datagram ({type(e).__name__}: {e})") from None
+
+    def open_data(self, buf: memoryview, n: int, session: int) -> np.ndarray | None:
+        """The rows of the DATA datagram ``buf[:n]`` of sender session ``session``, accepted and
+        recorded in its replay window: the control stream's path, with no :class:`Packet` or
+        :class:`Data` object. None when the datagram is anything else (another kind, session,
+        version, flags or size, or a session not yet in a window: the first datagram of a
+        session is a handshake); then :meth:`open` decides. :class:`DecodeError` when it is
+        refused, with the reasons and messages of :meth:`open` (state unchanged then).
+
+        ``buf`` is a view of the caller's receive buffer, the same one every call: the views of
+        it that the AEAD reads are made once (per datagram length, at most :data:`MAX_DATAGRAM`).
+        The checks are those of :meth:`open` followed by :meth:`commit`, in the same order."""
+        h0, s, counter = _DATA_HEAD_UNPACK_FROM(buf, 0)
+        if s != session or (h0 != self._data_h0[0] and h0 != self._data_h0[1]) or not OVERHEAD <= n <= MAX_DATAGRAM:
+            return None
+        sess = self._sessions.get(s)
+        if sess is None:
+            return None
+        w = sess.window
+        if counter <= w.highest:
+            why = w.check(counter)
+            if why is not None:
+                raise DecodeError("replay", f"session {s:08x}: {why}")
+        if buf is not self._rx_buf:
+            self._rx_buf, self._rx_ct = buf, {}
+            self._rx_nonce, self._rx_aad = buf[NONCE_OFFSET:HEADER_LEN], buf[:HEADER_LEN]
+        ct = self._rx_ct.get(n)
+        if ct is None:
+            ct = self._rx_ct[n] = buf[HEADER_LEN:n]
+        try:
+            rows = decode_rows(self._decrypt(self._rx_nonce, ct, self._rx_aad))
+        except InvalidTag:
+            raise _bad_tag(DATA, s, counter) from None
+        except DecodeError:
+            raise
+        except Exception as e:  # defence in depth, as in open()
+            raise DecodeError("malformed", f"malformed datagram ({type(e).__name__}: {e})") from None
+        w.commit(counter)
+        self._use += 1
+        sess.last_used = self._use
+        return rows
 
     def commit(self, pkt: Packet) -> str | None:
         """Record a verified packet's counter in its session's window; None when it was new, else
@@ -1150,8 +1204,7 @@ class Opener:
         try:
             payload = self._aead.decrypt(data[NONCE_OFFSET:HEADER_LEN], data[HEADER_LEN:], data[:HEADER_LEN])
         except InvalidTag:
-            raise DecodeError("bad_tag", f"authentication tag of {KIND_NAMES[kind]} datagram (session {session:08x}, "
-                              f"counter {counter}) does not verify") from None
+            raise _bad_tag(kind, session, counter) from None
         body = Data(decode_rows(payload)) if kind == DATA else decode_body(kind, payload)
         if commit:
             self._commit(session, counter)
@@ -1201,6 +1254,11 @@ class Opener:
     def window_state(self) -> dict[int, tuple[int, int, bool]]:
         """Snapshot {session id: (highest counter, bitmap, pinned)} for tests and diagnostics."""
         return {k: (*s.window.state(), s.pinned) for k, s in self._sessions.items()}
+
+
+def _bad_tag(kind: int, session: int, counter: int) -> DecodeError:
+    return DecodeError("bad_tag", f"authentication tag of {KIND_NAMES[kind]} datagram (session {session:08x}, "
+                       f"counter {counter}) does not verify")
 
 
 def nonce_of(datagram: bytes) -> bytes:

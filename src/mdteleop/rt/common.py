@@ -12,9 +12,19 @@ import warnings
 from collections import Counter
 from typing import Any, Callable, TextIO
 
+import numpy as np
 from numba import njit
 
-from mdteleop.net.mcaplog import LOG_BLOCK_SLOTS, LogBlock, McapLogger
+from mdteleop.net.mcaplog import (
+    FILL_DROPPED,
+    FILL_ENTRIES,
+    FILL_USED,
+    LOG_BLOCK_HEAD,
+    LOG_BLOCK_SLOTS,
+    LogBlock,
+    McapLogger,
+    write_block,
+)
 from mdteleop.rt.loop import LoopStats, RtLoop
 from mdteleop.signals import SignalExit
 
@@ -95,31 +105,56 @@ def open_block(log, slots: int = LOG_BLOCK_SLOTS) -> LogBlock:
     return block
 
 
+def block_arrays(block: LogBlock | None) -> tuple:
+    """(slots, their int64 view, fill) of ``block`` for a compiled tick's handle; for None (no
+    log) those of a scratch block that is never written, so that the handle's field types, and
+    the compiled tick, are the same with and without a log."""
+    if block is None:
+        buf = np.zeros(1)
+        return buf, buf.view(np.int64), np.zeros(3, dtype=np.int64)
+    return block.buf, block.ibuf, block.fill
+
+
+def flush_block(log, block: LogBlock | None) -> None:
+    """Hand the entries a runtime's ticks gathered in ``block`` to ``log`` (at the loop's end; the
+    ticks do it every :data:`LOG_HANDOFF_TICKS`)."""
+    if block is not None and not log.closed:
+        write_block(log, block)
+
+
 @njit(cache=True, error_model="numpy", inline="always")
 def log_entry(buf, ibuf, fill, ch: int, t_ns: int, n: int) -> int:
     """Reserve an entry of ``n`` values on block channel ``ch`` at log time ``t_ns`` [ns] in a
     ``net.mcaplog.LogBlock`` (``buf`` its float64 slots, ``ibuf`` their int64 view, ``fill``);
     returns the slot of its first value, or -1 when the block is full (the entry is counted as
     dropped: the tick never waits for the log). Compiled; the ticks inline it."""
-    p = fill[0]
-    if p + 3 + n > buf.shape[0]:
-        fill[2] += 1
+    p = fill[FILL_USED]
+    if p + LOG_BLOCK_HEAD + n > buf.shape[0]:
+        fill[FILL_DROPPED] += 1
         return -1
     ibuf[p] = ch
     ibuf[p + 1] = t_ns
     ibuf[p + 2] = n
-    fill[0] = p + 3 + n
-    fill[1] += 1
-    return p + 3
+    fill[FILL_USED] = p + LOG_BLOCK_HEAD + n
+    fill[FILL_ENTRIES] += 1
+    return p + LOG_BLOCK_HEAD
 
 
 @njit(cache=True, error_model="numpy", inline="always")
-def log_row(buf, ibuf, fill, ch: int, t_ns: int, row) -> None:
-    """A message row (its MSG_LEN values) as an entry of a log block (:func:`log_entry`)."""
+def log_row(buf, ibuf, fill, ch: int, t_ns: int, row) -> int:
+    """The values of ``row`` (a message row, a trace record) as an entry of a log block
+    (:func:`log_entry`); returns the slot of its first value (-1: the block was full)."""
     i = log_entry(buf, ibuf, fill, ch, t_ns, row.shape[0])
     if i >= 0:
         for j in range(row.shape[0]):
             buf[i + j] = row[j]
+    return i
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def log_half_full(buf, fill) -> bool:
+    """The log block is more than half full: the tick asks the runtime to hand it over now."""
+    return fill[FILL_USED] * 2 > buf.shape[0]
 
 
 class Reporter:

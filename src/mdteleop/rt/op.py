@@ -57,6 +57,7 @@ from mdteleop.rt.common import (
     Reporter,
     StopSignals,
     clean_json,
+    flush_block,
     log_status,
     open_block,
 )
@@ -577,8 +578,7 @@ class OpRuntime:
     def flush_log(self) -> None:
         """Hand the log entries the ticks gathered to the log (at the loop's end; the ticks do it every
         ``LOG_HANDOFF_TICKS``)."""
-        if self._block is not None and not self.log.closed:
-            write_block(self.log, self._block)
+        flush_block(self.log, self._block)
 
     def shutdown(self) -> None:
         """Forces off and BYE to the TOP (idempotent), at the end of the loop however it ended

@@ -28,7 +28,7 @@ from numba import njit, types
 from numba.experimental import structref
 
 from mdteleop.core import messages as M
-from mdteleop.rt.common import keep_finite_rows, limit_force, log_entry, log_row
+from mdteleop.rt.common import block_arrays, keep_finite_rows, limit_force, log_half_full, log_row
 from mdteleop.sim import operator as O
 from mdteleop.stations import op as OPS
 from mdteleop.stations import top as TOPS
@@ -311,13 +311,8 @@ def op_tick(h, rows, t_s, t0_s, flags, t_ns):
         g[26], g[27], g[28], g[29], g[30] = s.delay_est_s, s.energy_j, s.link_gain, stale, status
         g[31], g[32] = s.cell_measured, s.arm_request
         if logging:
-            buf = h.log_buf
-            j = log_entry(buf, h.log_ibuf, h.log_fill, h.log_ch[LOG_TRACE], t_ns, N_TRACE)
-            ctr[CTR_TRACE_AT] = j
-            if j >= 0:
-                for i in range(N_TRACE):
-                    buf[j + i] = g[i]
-    if logging and h.log_fill[0] * 2 > h.log_buf.shape[0]:
+            ctr[CTR_TRACE_AT] = log_row(h.log_buf, h.log_ibuf, h.log_fill, h.log_ch[LOG_TRACE], t_ns, g)
+    if logging and log_half_full(h.log_buf, h.log_fill):
         res |= RES_LOG_FULL
     return n_ok | (res << RES_SHIFT)
 
@@ -340,16 +335,14 @@ def make_op_tick(station, side, tally, model, recorder, f_max_n: float, block=No
     arrays.ctr[CTR_PREV_STALE:CTR_PREV_EVER + 1] = -2  # nothing seen yet: the first tick is supervised
     arrays.ctr[CTR_TRACE_AT] = -1
     log_ch = np.zeros(LOG_CH_LEN, dtype=np.int64)
-    if block is None:  # a block that is never written (the field types stay the same)
-        buf, fill = np.zeros(1), np.zeros(3, dtype=np.int64)
-    else:
-        buf, fill = block.buf, block.fill
+    buf, ibuf, fill = block_arrays(block)
+    if block is not None:
         log_ch[LOG_ON], log_ch[LOG_TRACE] = 1, trace_channel
     h = _new_op_tick(station.st, station.p, station.kmap, station.hist, station.inbox, station.outbox,
                      side.o_st, side.o_p, side.targets, side.categories, side.results, side.perc_buf, side.rng,
                      side.w_st, side.w_p, arrays.xin, tally.counters, model.cells, model.seq,
                      station.st.view(np.int64), recorder.state_index, recorder.words, recorder.inputs, recorder.fill,
-                     arrays.trace, float(f_max_n), arrays.ctr, arrays.out, buf, buf.view(np.int64), fill, log_ch)
+                     arrays.trace, float(f_max_n), arrays.ctr, arrays.out, buf, ibuf, fill, log_ch)
     return h, arrays
 
 

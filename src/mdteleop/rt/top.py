@@ -67,6 +67,7 @@ from mdteleop.rt.common import (
     LoopDriver,
     Reporter,
     StopSignals,
+    flush_block,
     log_status,
     open_block,
     warm_up_stations,
@@ -678,8 +679,7 @@ class TopRuntime:
     def flush_log(self) -> None:
         """Hand the log entries the ticks gathered to the log (at the loop's end; the ticks do it every
         ``LOG_HANDOFF_TICKS``)."""
-        if self._block is not None and not self.log.closed:
-            write_block(self.log, self._block)
+        flush_block(self.log, self._block)
 
     def shutdown(self) -> None:
         """Stop the robot, say BYE to the OP, record the final counters (idempotent)."""

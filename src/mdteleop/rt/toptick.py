@@ -31,7 +31,7 @@ from numba import njit, types
 from numba.experimental import structref
 
 from mdteleop.core import messages as M
-from mdteleop.rt.common import keep_finite_rows, limit_force, log_entry, log_row
+from mdteleop.rt.common import block_arrays, keep_finite_rows, limit_force, log_entry, log_half_full, log_row
 from mdteleop.sim import world as W
 from mdteleop.stations import top as TOPS
 
@@ -144,11 +144,8 @@ def top_tick_handle(station: TOPS.TopStation, world=None, block=None,
     io[IO_OW_BUCKET], io[IO_OW_BUCKET_MIN], io[IO_OW_BUCKET_S] = math.nan, math.inf, 1.0
     trace = np.zeros(TRACE_LEN)
     log_ch = np.zeros(LOG_CH_LEN, dtype=np.int64)
-    if block is None:  # a block that is never written (the field types stay the same)
-        buf, fill = np.zeros(1), np.zeros(3, dtype=np.int64)
-        ibuf = buf.view(np.int64)
-    else:
-        buf, ibuf, fill = block.buf, block.ibuf, block.fill
+    buf, ibuf, fill = block_arrays(block)
+    if block is not None:
         log_ch[LOG_ON] = 1
         log_ch[LOG_TRACE], log_ch[LOG_RANGES], log_ch[LOG_COMMAND_IN] = channels
     arrays = (station.st, station.p, station.cells, station.rls, station.fitbuf, station.sensor_geom,
@@ -302,17 +299,14 @@ def _station_part(h, rows: np.ndarray, take: bool, arm_ok: bool, check_fault: bo
                 break
         if logging:
             buf = h.log_buf
-            j = log_entry(buf, h.log_ibuf, h.log_fill, h.log_ch[LOG_TRACE], t_ns, TRACE_LEN)
-            if j >= 0:
-                for i in range(TRACE_LEN):
-                    buf[j + i] = tr[i]
+            log_row(buf, h.log_ibuf, h.log_fill, h.log_ch[LOG_TRACE], t_ns, tr)
             if flags & FLAG_RANGES:  # (t_s, one reading per sensor, NaN: none from it)
                 j = log_entry(buf, h.log_ibuf, h.log_fill, h.log_ch[LOG_RANGES], t_ns, ranges.shape[0] + 1)
                 if j >= 0:
                     buf[j] = t_s
                     for i in range(ranges.shape[0]):
                         buf[j + 1 + i] = ranges[i]
-    if h.log_fill[0] * 2 > h.log_buf.shape[0]:
+    if log_half_full(h.log_buf, h.log_fill):
         flags |= FLAG_LOG_FULL
     return kept, flags
 

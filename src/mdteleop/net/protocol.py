@@ -1126,11 +1126,9 @@ class Opener:
         sess = self._sessions.get(s)
         if sess is None:
             return None
-        w = sess.window
-        if counter <= w.highest:
-            why = w.check(counter)
-            if why is not None:
-                raise DecodeError("replay", f"session {s:08x}: {why}")
+        why = sess.window.check(counter)
+        if why is not None:
+            raise DecodeError("replay", f"session {s:08x}: {why}")
         if buf is not self._rx_buf:
             self._rx_buf, self._rx_ct = buf, {}
             self._rx_nonce, self._rx_aad = buf[NONCE_OFFSET:HEADER_LEN], buf[:HEADER_LEN]
@@ -1145,9 +1143,7 @@ class Opener:
             raise
         except Exception as e:  # defence in depth, as in open()
             raise DecodeError("malformed", f"malformed datagram ({type(e).__name__}: {e})") from None
-        w.commit(counter)
-        self._use += 1
-        sess.last_used = self._use
+        self._commit(s, counter, sess)
         return rows
 
     def commit(self, pkt: Packet) -> str | None:

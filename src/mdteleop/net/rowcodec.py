@@ -38,6 +38,22 @@ _SIGNATURES = [types.int64(_BUF, types.Array(types.float64, 2, "C")),
                types.int64(_BUF, types.Array(types.float64, 2, "A", readonly=True))]
 
 
+@njit(cache=True, inline="always")
+def _known_type(t) -> bool:
+    """``t`` (a row's field 0, or its wire byte) is one of :data:`ROW_TYPES`."""
+    for k in ROW_TYPES:
+        if t == k:
+            return True
+    return False
+
+
+@njit(cache=True, inline="always")
+def _valid_seq(seq: float) -> bool:
+    """``seq`` is a sequence number: an integer in 0..2^53."""
+    return 0.0 <= seq < SEQ_LIMIT and seq == math.floor(seq)
+
+
+
 @njit(_SIGNATURES, cache=True)
 def encode_rows_kernel(buf, rows):
     """Write the DATA payload of ``rows`` (float64, shape (n, MSG_LEN), n >= 1) to ``buf``
@@ -55,14 +71,9 @@ def encode_rows_kernel(buf, rows):
             if not math.isfinite(rows[i, j]):
                 return -(ERR_NON_FINITE + 4 * (j + MSG_LEN * i))
         t = rows[i, 0]
-        known = False
-        for k in ROW_TYPES:
-            if t == k:
-                known = True
-        if not known:
+        if not _known_type(t):
             return -(ERR_TYPE + 4 * MSG_LEN * i)
-        seq = rows[i, 1]
-        if seq < 0.0 or seq >= SEQ_LIMIT or seq != math.floor(seq):
+        if not _valid_seq(rows[i, 1]):
             return -(ERR_SEQ + 4 * (1 + MSG_LEN * i))
         # the last field that is not +0.0 (the all-zero bit pattern; -0.0 has its sign bit set
         # and is kept); fields 1..n are sent, seq and t_send always
@@ -105,11 +116,7 @@ def decode_rows_kernel(payload, out):
             return -(DEC_HEAD_TRUNCATED + 8 * (i + 16 * 16 * off))
         t = payload[off]
         n = payload[off + 1]
-        known = False
-        for k in ROW_TYPES:
-            if t == k:
-                known = True
-        if not known:
+        if not _known_type(t):
             return -(DEC_TYPE + 8 * (i + 16 * 16 * off))
         if n < F_T_SEND or n > MSG_LEN - 1:
             return -(DEC_COUNT + 8 * (i + 16 * 16 * off))
@@ -123,8 +130,7 @@ def decode_rows_kernel(payload, out):
         for j in range(n):
             if not math.isfinite(vals[j]):
                 return -(DEC_NON_FINITE + 8 * (i + 16 * (j + 1 + 16 * (start + 8 * j))))
-        seq = vals[0]
-        if seq < 0.0 or seq >= SEQ_LIMIT or seq != math.floor(seq):
+        if not _valid_seq(vals[0]):
             return -(DEC_SEQ + 8 * (i + 16 * (1 + 16 * start)))
         out[i, 0] = t
         out[i, 1 : n + 1] = vals

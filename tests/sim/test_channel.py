@@ -110,3 +110,33 @@ def test_rows_taken_in_place_stay_valid_while_the_tick_sends():
         np.testing.assert_array_equal(b.wheel[slot, :n], before)
         assert all(0 <= (k - r[1] // 10) < w for r in before)
     assert b.st[0]["overflow"] > 0  # the spill did run to the last slot
+
+
+def test_reserved_rows_written_in_place_are_delivered_as_sent_rows():
+    """channel_reserve + writing the row where it says (what the simulator's stations do) gives
+    the deliveries, counters and draws of channel_send, with loss, duplicates, jitter, overflow."""
+    from mdteleop.sim.channel import channel_reserve
+
+    p = channel_params(0.02, 0.001, jitter_s=0.004, reorder=True, loss=0.1, duplicate=0.1, burst=True)
+    sent, reserved = ChannelBuffers(p, slot_capacity=2), ChannelBuffers(p, slot_capacity=2)
+    rng_a, rng_b = np.random.default_rng(3), np.random.default_rng(3)
+    inbox = np.zeros((8, MSG_LEN))
+    row = np.zeros((1, MSG_LEN))
+    got_a, got_b = [], []
+    for k in range(5000):
+        n = channel_deliver(sent.st, sent.wheel, sent.count, k, inbox, 0)
+        got_a += [tuple(inbox[i, :3]) for i in range(n)]
+        n = channel_deliver(reserved.st, reserved.wheel, reserved.count, k, inbox, 0)
+        got_b += [tuple(inbox[i, :3]) for i in range(n)]
+        for m in range(3):  # three packets a tick into two rows a slot: some spill, some overflow
+            row[0, :3] = (k, m, k * 0.5)
+            channel_send(sent.p, sent.st, sent.wheel, sent.count, rng_a, k, row, 0)
+            s0, r0, s1, r1 = channel_reserve(reserved.p, reserved.st, reserved.wheel, reserved.count, rng_b, k)
+            for s, r in ((s0, r0), (s1, r1)):
+                if r >= 0:
+                    reserved.wheel[s, r, :] = row[0]
+    assert got_a == got_b and len(got_a) > 5000
+    assert sent.st[0].tolist() == reserved.st[0].tolist()
+    st = dict(zip(sent.st.dtype.names, sent.st[0].tolist()))
+    assert st["lost"] > 0 and st["duplicated"] > 0 and st["overflow"] > 0
+    assert rng_a.random() == rng_b.random()

@@ -98,27 +98,30 @@ def channel_params(delay_s: float, dt_s: float, jitter_s: float = 0.0, reorder: 
 
 
 @njit(cache=True, error_model="numpy", inline="always")
-def _enqueue(st, wheel, count, at_tick: int, last_tick: int, src: np.ndarray, i: int) -> int:
-    """Put row ``src[i]`` in the slot of ``at_tick``, or of the first later tick up to
-    ``last_tick`` with room; returns the tick used (``overflow`` counted if none)."""
-    # rows are addressed as (array, index), never as views: a view costs a reference
-    # count increment and decrement per packet in compiled code
+def _place(st, wheel, count, at_tick: int, last_tick: int) -> tuple[int, int, int]:
+    """A place for one packet in the slot of ``at_tick``, or of the first later tick up to
+    ``last_tick`` with room: returns (tick used, slot, row), the slot's count taken (the row is
+    the caller's to write); row -1 when no slot has room (``overflow`` counted)."""
     mask = wheel.shape[0] - 1  # ticks are >= 0 and the wheel a power of two: tick % W
     for k in range(last_tick - at_tick + 1):  # a full slot spills into the next one (later: FIFO holds)
         slot = (at_tick + k) & mask
         c = count[slot]
         if c < wheel.shape[1]:
-            for j in range(wheel.shape[2]):
-                wheel[slot, c, j] = src[i, j]
             count[slot] = c + 1
-            return at_tick + k
+            return at_tick + k, slot, c
     st[0].overflow += 1
-    return at_tick
+    return at_tick, 0, -1
 
 
 @njit(cache=True, error_model="numpy", inline="always")
-def channel_send(p, st, wheel, count, rng, tick: int, src: np.ndarray, i: int) -> None:
-    """Send row ``src[i]`` at ``tick``; it is delivered at tick + delay (+ jitter) unless lost."""
+def channel_reserve(p, st, wheel, count, rng, tick: int) -> tuple[int, int, int, int]:
+    """Send a packet at ``tick`` whose row is written afterwards: the channel's draws (loss,
+    duplication, jitter) and counters as :func:`channel_send`, and returns where its copies
+    go, (slot, row, slot of the duplicate, its row), the packet being ``wheel[slot, row]``;
+    row -1: no copy (lost, or no room). The rows reserved are delivered only at a later tick
+    (at least ``tick + 1``), so the caller writes them in place before any delivery, and a
+    station writes its message straight into the wheel, with no copy through an outbox.
+    """
     q = p[0]
     s = st[0]
     s.sent += 1
@@ -135,13 +138,14 @@ def channel_send(p, st, wheel, count, rng, tick: int, src: np.ndarray, i: int) -
         pl = q.loss
     if pl > 0.0 and draw_random(rng) < pl:
         s.lost += 1
-        return
+        return 0, -1, 0, -1
     copies = 1
     if q.duplicate > 0.0 and draw_random(rng) < q.duplicate:
         copies = 2
         s.duplicated += 1
     w = wheel.shape[0]
-    for _ in range(copies):
+    slot0, row0, slot1, row1 = 0, -1, 0, -1
+    for n in range(copies):
         dl = q.delay_ticks
         if q.jitter_ticks > 0.0:
             dl += q.jitter_ticks * draw_normal(rng)
@@ -154,9 +158,29 @@ def channel_send(p, st, wheel, count, rng, tick: int, src: np.ndarray, i: int) -
         if q.reorder == 0 and at < s.last_deliver:
             at = s.last_deliver
         # tick + w - 1 is the last tick whose slot is not delivered before it comes round
-        at = _enqueue(st, wheel, count, at, tick + w - 1, src, i)
+        at, slot, row = _place(st, wheel, count, at, tick + w - 1)
+        if n == 0:
+            slot0, row0 = slot, row
+        else:
+            slot1, row1 = slot, row
         if at > s.last_deliver:
             s.last_deliver = at
+    return slot0, row0, slot1, row1
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def channel_send(p, st, wheel, count, rng, tick: int, src: np.ndarray, i: int) -> None:
+    """Send row ``src[i]`` at ``tick``; it is delivered at tick + delay (+ jitter) unless lost
+    (:func:`channel_reserve`, then the row copied into its places)."""
+    slot0, row0, slot1, row1 = channel_reserve(p, st, wheel, count, rng, tick)
+    # rows are addressed as (array, index), never as views: a view costs a reference count
+    # increment and decrement per packet in compiled code
+    if row0 >= 0:
+        for j in range(wheel.shape[2]):
+            wheel[slot0, row0, j] = src[i, j]
+    if row1 >= 0:
+        for j in range(wheel.shape[2]):
+            wheel[slot1, row1, j] = src[i, j]
 
 
 @njit(cache=True, error_model="numpy", inline="always")
@@ -168,7 +192,7 @@ def channel_take(st, wheel, count, tick: int) -> tuple[int, int]:
     ``tick + 1`` to ``tick + W - 1`` at the latest (:func:`channel_send`), never in this slot,
     so a station may read them where they lie, with no copy into an inbox.
     """
-    slot = tick & (wheel.shape[0] - 1)  # tick % W (see _enqueue)
+    slot = tick & (wheel.shape[0] - 1)  # tick % W (see _place)
     c = count[slot]
     count[slot] = 0
     st[0].delivered += c

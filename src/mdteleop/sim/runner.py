@@ -172,19 +172,31 @@ def _loop(
         OPS.op_receive(ops, op_q, kmap, ch_w1[sl1], n1, t)
         n_upd, onx, ony, onz, od = OPS.op_receive(ops, op_q, kmap, ch_w2[sl2], n2, t)
         OPS.op_receive(ops, op_q, kmap, ch_w3[sl3], n3, t)
-        n_out = OPS.op_control(op_st, op_p, kmap, hist, n_upd, onx, ony, onz, od, op_out,
-                               ws.xm_x, ws.xm_y, ws.xm_z, ws.vm_x, ws.vm_y, ws.vm_z, t)
-        for i in range(n_out):
-            _send(int(op_out[i, M.F_TYPE]), op_out, i, ch_p0, ch_s0, ch_w0, ch_c0, ch_p1, ch_s1, ch_w1, ch_c1,
-                  ch_p2, ch_s2, ch_w2, ch_c2, ch_p3, ch_s3, ch_w3, ch_c3, rng_c0, rng_c1, rng_c2, rng_c3, k)
+        # its command is written straight into the forward channel's wheel, where it is delivered
+        # from (C.channel_reserve: the channel's draws as a send makes them; a lost command goes
+        # to op_out, which nothing reads)
+        sl, row, sl_dup, row_dup = C.channel_reserve(ch_p0, ch_s0, ch_w0, ch_c0, rng_c0, k)
+        dst, d_row = (ch_w0[sl], row) if row >= 0 else (op_out, 0)
+        OPS.op_control(op_st, op_p, kmap, hist, n_upd, onx, ony, onz, od, dst, d_row,
+                       ws.xm_x, ws.xm_y, ws.xm_z, ws.vm_x, ws.vm_y, ws.vm_z, t)
+        if row_dup >= 0:
+            for j in range(M.MSG_LEN):
+                ch_w0[sl_dup, row_dup, j] = dst[d_row, j]
         # 3. operator and device
         O.operator_device_tick(o_st, o_p, targets, categories, results, perc_buf, rng_o, ws, wq,
                                ops.fx, ops.fy, ops.fz, ops.video_contact != 0, ops.video_x, ops.video_y, ops.video_z, t)
         # 4. sensors, camera, TOP
         fsx, fsy, fsz, ready = W.sense_all(ws, wq, geom, rng_w, k, ranges, cam_q, frame)
-        n_out = TOPS.top_step(top_st, top_p, cells, rls, fitbuf, geom, ch_w0[sl0], n_top, top_out,
-                              ws.xs_x, ws.xs_y, ws.xs_z, ws.vs_x, ws.vs_y, ws.vs_z,
-                              fsx, fsy, fsz, ranges, frame, ready, t)
+        # the telemetry straight into the telemetry channel's wheel, as the command above
+        sl, row, sl_dup, row_dup = C.channel_reserve(ch_p1, ch_s1, ch_w1, ch_c1, rng_c1, k)
+        dst, d_row = (ch_w1[sl], row) if row >= 0 else (top_out, 0)
+        n_out = TOPS.top_step_to(top_st, top_p, cells, rls, fitbuf, geom, ch_w0[sl0], n_top, dst, d_row, top_out, 0,
+                                 ws.xs_x, ws.xs_y, ws.xs_z, ws.vs_x, ws.vs_y, ws.vs_z,
+                                 fsx, fsy, fsz, ranges, frame, ready, t)
+        if row_dup >= 0:
+            for j in range(M.MSG_LEN):
+                ch_w1[sl_dup, row_dup, j] = dst[d_row, j]
+        # the rest (model updates, video) through top_out
         for i in range(n_out):
             _send(int(top_out[i, M.F_TYPE]), top_out, i, ch_p0, ch_s0, ch_w0, ch_c0, ch_p1, ch_s1, ch_w1, ch_c1,
                   ch_p2, ch_s2, ch_w2, ch_c2, ch_p3, ch_s3, ch_w3, ch_c3, rng_c0, rng_c1, rng_c2, rng_c3, k)

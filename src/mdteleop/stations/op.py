@@ -193,13 +193,13 @@ def op_step(
     """
     # --- model updates, telemetry (delay estimate), video
     n_upd, onx, ony, onz, od = op_receive(st[0], p[0], kmap, inbox, n_in, t_s)
-    return op_control(st, p, kmap, hist, n_upd, onx, ony, onz, od, outbox, xmx, xmy, xmz, vmx, vmy, vmz, t_s)
+    return op_control(st, p, kmap, hist, n_upd, onx, ony, onz, od, outbox, 0, xmx, xmy, xmz, vmx, vmy, vmz, t_s)
 
 
 @njit(cache=True, error_model="numpy", inline="always")
 def op_control(
     st: np.ndarray, p: np.ndarray, kmap: np.ndarray, hist: np.ndarray,
-    n_upd: int, onx: float, ony: float, onz: float, od: float, outbox: np.ndarray,
+    n_upd: int, onx: float, ony: float, onz: float, od: float, outbox: np.ndarray, row: int,
     xmx: float, xmy: float, xmz: float, vmx: float, vmy: float, vmz: float,
     t_s: float,
 ) -> int:
@@ -207,8 +207,10 @@ def op_control(
     displacement (Eqs. 3-4), rendering (Eq. 1), link supervision, passivity observer and the
     outgoing command. ``n_upd`` and the plane before the updates (``onx, ony, onz, od``) are
     what ``op_receive`` returned (summed / the first, when the messages came in several
-    calls, as the simulator's loop reads each channel's rows in place). Returns the number of
-    rows written to ``outbox``.
+    calls, as the simulator's loop reads each channel's rows in place). Writes one row, the
+    command, to ``outbox[row]`` (the simulator's loop passes a row of the forward channel's
+    timing wheel, so the command is written where it is delivered from, with no copy) and
+    returns 1, the number of rows written.
     """
     s = st[0]
     q = p[0]
@@ -286,7 +288,7 @@ def op_control(
 
     # --- outgoing command
     s.cmd_seq += 1
-    o = outbox[0]
+    o = outbox[row]
     for j in range(M.MSG_LEN):
         o[j] = 0.0
     o[M.F_TYPE] = M.MSG_COMMAND

@@ -206,7 +206,28 @@ def top_step(
     F_meas [N] (pushing it out of the object, along +n); ``ranges`` [m] one distance
     reading per sensor (NaN: no reading this tick or out of range); ``frame`` a video
     frame row to forward when ``frame_ready``. Writes the actuator force to ``st``
-    fields fx, fy, fz [N] and returns the number of outgoing rows in ``outbox``.
+    fields fx, fy, fz [N] and returns the number of outgoing rows in ``outbox``, the
+    telemetry first (:func:`top_step_to` with the telemetry in row 0).
+    """
+    return top_step_to(st, p, cells, rls, fitbuf, sensor_geom, inbox, n_in, outbox, 0, outbox, 1,
+                       xsx, xsy, xsz, vsx, vsy, vsz, fmeas_x, fmeas_y, fmeas_z, ranges, frame, frame_ready, t_s)
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def top_step_to(
+    st: np.ndarray, p: np.ndarray, cells: np.ndarray, rls: np.ndarray,
+    fitbuf: np.ndarray, sensor_geom: np.ndarray,
+    inbox: np.ndarray, n_in: int, tele: np.ndarray, tele_row: int, outbox: np.ndarray, n_out: int,
+    xsx: float, xsy: float, xsz: float, vsx: float, vsy: float, vsz: float,
+    fmeas_x: float, fmeas_y: float, fmeas_z: float,
+    ranges: np.ndarray, frame: np.ndarray, frame_ready: bool,
+    t_s: float,
+) -> int:
+    """:func:`top_step` with the telemetry row (one every tick) written to ``tele[tele_row]``
+    and the other outgoing rows (model updates, video) to ``outbox`` from row ``n_out``;
+    returns the row after the last one written to ``outbox``. The simulator's loop passes a
+    row of the backward channel's timing wheel as ``tele``, so the telemetry is written where
+    it is delivered from, with no copy (``sim.channel.channel_reserve``).
     """
     s = st[0]
     q = p[0]
@@ -214,7 +235,6 @@ def top_step(
     s.gap_s = gap
     s.t_s = t_s
     s.tick += 1
-    n_out = 0
 
     # --- a gap in this station's own loop (the process did not run: a stall) is time in which
     # no command was received, whatever the socket queued meanwhile: like missing commands,
@@ -416,7 +436,7 @@ def top_step(
 
     # --- outgoing: telemetry with echo, model updates (with repeats), video
     s.tele_seq += 1
-    o = outbox[n_out]
+    o = tele[tele_row]
     _clear(o)
     o[M.F_TYPE] = M.MSG_TELEMETRY
     o[M.F_SEQ] = s.tele_seq
@@ -430,7 +450,6 @@ def top_step(
     else:
         o[M.T_ECHO_SEQ] = -1.0
     o[M.T_STATUS] = s.status
-    n_out += 1
 
     if s.plane_valid != 0 and s.plane_repeats > 0 and t_s >= s.plane_next_t_s:
         s.plane_repeats -= 1

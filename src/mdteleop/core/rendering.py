@@ -13,6 +13,8 @@ import math
 
 from numba import njit
 
+from mdteleop.core.hints import scale_to_limit
+
 
 @njit(cache=True, error_model="numpy")
 def render_plane(
@@ -47,7 +49,4 @@ def saturate3(fx: float, fy: float, fz: float, f_max_n: float) -> tuple[float, f
     m = math.sqrt(fx * fx + fy * fy + fz * fz)
     if not math.isfinite(m):
         return 0.0, 0.0, 0.0
-    if m > f_max_n:
-        s = f_max_n / m
-        return fx * s, fy * s, fz * s
-    return fx, fy, fz
+    return scale_to_limit(fx, fy, fz, m, f_max_n)  # a branch, not a division every tick

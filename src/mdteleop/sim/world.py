@@ -25,6 +25,7 @@ from numba import njit
 from mdteleop.core import messages as M
 from mdteleop.core.filters import lowpass_alpha
 from mdteleop.core.geometry import plane_basis, plane_coords_in, ray_plane
+from mdteleop.core.hints import scale_to_limit
 from mdteleop.core.model import cell_index
 from mdteleop.core.records import make_record
 from mdteleop.core.ring import ring_next, ring_wrap
@@ -283,9 +284,8 @@ def device_integrate(s, q, fmx: float, fmy: float, fmz: float, fhx: float, fhy: 
     m = math.sqrt(fmx * fmx + fmy * fmy + fmz * fmz)
     if not math.isfinite(m):
         fmx, fmy, fmz, m = 0.0, 0.0, 0.0, 0.0
-    if m > q.dev_f_max_n:
-        sc = q.dev_f_max_n / m
-        fmx, fmy, fmz = fmx * sc, fmy * sc, fmz * sc
+    # a branch, not a division every tick: the integration waits for no limit check
+    fmx, fmy, fmz = scale_to_limit(fmx, fmy, fmz, m, q.dev_f_max_n)
     dt = q.dt_s
     im = q.dev_inv_mass
     b = q.dev_b_n_s_per_m

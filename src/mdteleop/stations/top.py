@@ -36,6 +36,7 @@ from mdteleop.core.estimation import (
     rls_update,
 )
 from mdteleop.core.geometry import fit_plane, plane_basis, plane_coords_in
+from mdteleop.core.hints import scale_to_limit
 from mdteleop.core.model import cell_index
 from mdteleop.core.records import copy_record, make_record
 from mdteleop.core.ring import ring_next
@@ -429,9 +430,8 @@ def top_step_to(
     if not (math.isfinite(fx) and math.isfinite(fy) and math.isfinite(fz)):
         fx, fy, fz = 0.0, 0.0, 0.0
     fm = math.sqrt(fx * fx + fy * fy + fz * fz)
-    if fm > q.f_max_n:
-        sc = q.f_max_n / fm
-        fx, fy, fz = fx * sc, fy * sc, fz * sc
+    # a branch, not a division every tick: the slave's integration waits for no limit check
+    fx, fy, fz = scale_to_limit(fx, fy, fz, fm, q.f_max_n)
     s.fx, s.fy, s.fz = fx, fy, fz
 
     # --- outgoing: telemetry with echo, model updates (with repeats), video

@@ -347,11 +347,13 @@ def top_step_to(
         rls_update(rls, s.pen_f_m, s.rate_f_m_per_s, s.one_f, fn, q.rls_lambda)
         k_est = rls_k(rls)
         s.k_est_n_per_m = k_est
-        rel = rls_rel_std(rls)
         kc = min(max(k_est, q.k_min_n_per_m), q.k_max_n_per_m)
+        # the estimate's relative std (a square root and a division) only where it is used: not
+        # on the ticks of a press after the release whose estimate stays within the deadband
         if cells[c, CELL_K_REPORTED] > 0.0:
             s.released = 1  # a reported stiffness is exact: no estimate replaces it
         elif s.released == 0:
+            rel = rls_rel_std(rls)
             if release_due(t_s - s.t_contact_s, rls[RLS_N], rel, q.measuring_time_s, q.min_samples,
                            q.release_rel_std):
                 s.released = 1
@@ -369,13 +371,15 @@ def top_step_to(
                     cells[c, CELL_REPEATS] = q.repeat_count
                     cells[c, CELL_NEXT_T] = t_s
                 s.last_update_t_s = t_s
-        elif (t_s - s.last_update_t_s) >= q.update_min_interval_s and rel <= q.update_rel_std and deadband_exceeded(
+        elif (t_s - s.last_update_t_s) >= q.update_min_interval_s and deadband_exceeded(
                 kc, cells[c, CELL_K_SENT], q.deadband_rel):
-            cells[c, CELL_K_SENT] = kc
-            cells[c, CELL_REL_STD] = rel
-            cells[c, CELL_REPEATS] = q.repeat_count
-            cells[c, CELL_NEXT_T] = t_s
-            s.last_update_t_s = t_s
+            rel = rls_rel_std(rls)
+            if rel <= q.update_rel_std:
+                cells[c, CELL_K_SENT] = kc
+                cells[c, CELL_REL_STD] = rel
+                cells[c, CELL_REPEATS] = q.repeat_count
+                cells[c, CELL_NEXT_T] = t_s
+                s.last_update_t_s = t_s
 
     # --- slave control (Eq. 2) with safety states
     cap = s.in_contact != 0 or (s.plane_valid != 0 and pen > -q.contact_margin_m)

@@ -312,14 +312,16 @@ def device_integrate(s, q, fmx: float, fmy: float, fmz: float, fhx: float, fhy: 
         # the reading of an axis changes only when the device moved along it: an axis at rest
         # (one the hand does not push) costs no division (xq_*: what was last quantised;
         # equal positions quantise to the same reading, -0.0 and 0.0 included)
+        # (np.floor: the float, where math.floor gives an int64 that the product converts back,
+        # two conversions on the device's latency chain; the same value for any |x| < 2**63)
         if s.xd_x != s.xq_x:
-            s.xm_x = math.floor(s.xd_x / res + 0.5) * res
+            s.xm_x = np.floor(s.xd_x / res + 0.5) * res
             s.xq_x = s.xd_x
         if s.xd_y != s.xq_y:
-            s.xm_y = math.floor(s.xd_y / res + 0.5) * res
+            s.xm_y = np.floor(s.xd_y / res + 0.5) * res
             s.xq_y = s.xd_y
         if s.xd_z != s.xq_z:
-            s.xm_z = math.floor(s.xd_z / res + 0.5) * res
+            s.xm_z = np.floor(s.xd_z / res + 0.5) * res
             s.xq_z = s.xd_z
     else:
         s.xm_x, s.xm_y, s.xm_z = s.xd_x, s.xd_y, s.xd_z

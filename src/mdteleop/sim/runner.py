@@ -89,13 +89,11 @@ CH_OF_TYPE = np.array([-1, CH_CMD, CH_TELE, CH_MODEL, CH_MODEL, CH_VIDEO], dtype
 
 
 @njit(cache=True, error_model="numpy", inline="always")
-def _send(msg_type: int, src, i: int, ch_p0, ch_s0, ch_w0, ch_c0, ch_p1, ch_s1, ch_w1, ch_c1,
-          ch_p2, ch_s2, ch_w2, ch_c2, ch_p3, ch_s3, ch_w3, ch_c3, r0, r1, r2, r3, tick: int) -> None:
-    if msg_type == M.MSG_COMMAND:
-        C.channel_send(ch_p0, ch_s0, ch_w0, ch_c0, r0, tick, src, i)
-    elif msg_type == M.MSG_TELEMETRY:
-        C.channel_send(ch_p1, ch_s1, ch_w1, ch_c1, r1, tick, src, i)
-    elif msg_type == M.MSG_STIFFNESS or msg_type == M.MSG_PLANE:
+def _send_model_video(msg_type: int, src, i: int, ch_p2, ch_s2, ch_w2, ch_c2, ch_p3, ch_s3, ch_w3, ch_c3,
+                      r2, r3, tick: int) -> None:
+    """Send row ``src[i]`` of the TOP's outbox: model updates and video, all it holds (the OP's
+    command and the TOP's telemetry are written straight into their channels' wheels)."""
+    if msg_type == M.MSG_STIFFNESS or msg_type == M.MSG_PLANE:
         C.channel_send(ch_p2, ch_s2, ch_w2, ch_c2, r2, tick, src, i)
     elif msg_type == M.MSG_VIDEO:
         C.channel_send(ch_p3, ch_s3, ch_w3, ch_c3, r3, tick, src, i)
@@ -198,8 +196,8 @@ def _loop(
                 ch_w1[sl_dup, row_dup, j] = dst[d_row, j]
         # the rest (model updates, video) through top_out
         for i in range(n_out):
-            _send(int(top_out[i, M.F_TYPE]), top_out, i, ch_p0, ch_s0, ch_w0, ch_c0, ch_p1, ch_s1, ch_w1, ch_c1,
-                  ch_p2, ch_s2, ch_w2, ch_c2, ch_p3, ch_s3, ch_w3, ch_c3, rng_c0, rng_c1, rng_c2, rng_c3, k)
+            _send_model_video(int(top_out[i, M.F_TYPE]), top_out, i, ch_p2, ch_s2, ch_w2, ch_c2,
+                              ch_p3, ch_s3, ch_w3, ch_c3, rng_c2, rng_c3, k)
         if record:
             rec[k, R_XS], rec[k, R_XS + 1], rec[k, R_XS + 2] = ws.xs_x, ws.xs_y, ws.xs_z
         # 5. slave

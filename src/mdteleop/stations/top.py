@@ -36,6 +36,7 @@ from mdteleop.core.estimation import (
     rls_update,
 )
 from mdteleop.core.geometry import fit_plane, plane_basis, plane_coords_in
+from mdteleop.core.hints import scale_to_limit
 from mdteleop.core.model import cell_index
 from mdteleop.core.records import copy_record, make_record
 from mdteleop.core.ring import ring_next
@@ -206,7 +207,28 @@ def top_step(
     F_meas [N] (pushing it out of the object, along +n); ``ranges`` [m] one distance
     reading per sensor (NaN: no reading this tick or out of range); ``frame`` a video
     frame row to forward when ``frame_ready``. Writes the actuator force to ``st``
-    fields fx, fy, fz [N] and returns the number of outgoing rows in ``outbox``.
+    fields fx, fy, fz [N] and returns the number of outgoing rows in ``outbox``, the
+    telemetry first (:func:`top_step_to` with the telemetry in row 0).
+    """
+    return top_step_to(st, p, cells, rls, fitbuf, sensor_geom, inbox, n_in, outbox, 0, outbox, 1,
+                       xsx, xsy, xsz, vsx, vsy, vsz, fmeas_x, fmeas_y, fmeas_z, ranges, frame, frame_ready, t_s)
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def top_step_to(
+    st: np.ndarray, p: np.ndarray, cells: np.ndarray, rls: np.ndarray,
+    fitbuf: np.ndarray, sensor_geom: np.ndarray,
+    inbox: np.ndarray, n_in: int, tele: np.ndarray, tele_row: int, outbox: np.ndarray, n_out: int,
+    xsx: float, xsy: float, xsz: float, vsx: float, vsy: float, vsz: float,
+    fmeas_x: float, fmeas_y: float, fmeas_z: float,
+    ranges: np.ndarray, frame: np.ndarray, frame_ready: bool,
+    t_s: float,
+) -> int:
+    """:func:`top_step` with the telemetry row (one every tick) written to ``tele[tele_row]``
+    and the other outgoing rows (model updates, video) to ``outbox`` from row ``n_out``;
+    returns the row after the last one written to ``outbox``. The simulator's loop passes a
+    row of the backward channel's timing wheel as ``tele``, so the telemetry is written where
+    it is delivered from, with no copy (``sim.channel.channel_reserve``).
     """
     s = st[0]
     q = p[0]
@@ -214,7 +236,6 @@ def top_step(
     s.gap_s = gap
     s.t_s = t_s
     s.tick += 1
-    n_out = 0
 
     # --- a gap in this station's own loop (the process did not run: a stall) is time in which
     # no command was received, whatever the socket queued meanwhile: like missing commands,
@@ -326,11 +347,13 @@ def top_step(
         rls_update(rls, s.pen_f_m, s.rate_f_m_per_s, s.one_f, fn, q.rls_lambda)
         k_est = rls_k(rls)
         s.k_est_n_per_m = k_est
-        rel = rls_rel_std(rls)
         kc = min(max(k_est, q.k_min_n_per_m), q.k_max_n_per_m)
+        # the estimate's relative std (a square root and a division) only where it is used: not
+        # on the ticks of a press after the release whose estimate stays within the deadband
         if cells[c, CELL_K_REPORTED] > 0.0:
             s.released = 1  # a reported stiffness is exact: no estimate replaces it
         elif s.released == 0:
+            rel = rls_rel_std(rls)
             if release_due(t_s - s.t_contact_s, rls[RLS_N], rel, q.measuring_time_s, q.min_samples,
                            q.release_rel_std):
                 s.released = 1
@@ -348,13 +371,15 @@ def top_step(
                     cells[c, CELL_REPEATS] = q.repeat_count
                     cells[c, CELL_NEXT_T] = t_s
                 s.last_update_t_s = t_s
-        elif (t_s - s.last_update_t_s) >= q.update_min_interval_s and rel <= q.update_rel_std and deadband_exceeded(
+        elif (t_s - s.last_update_t_s) >= q.update_min_interval_s and deadband_exceeded(
                 kc, cells[c, CELL_K_SENT], q.deadband_rel):
-            cells[c, CELL_K_SENT] = kc
-            cells[c, CELL_REL_STD] = rel
-            cells[c, CELL_REPEATS] = q.repeat_count
-            cells[c, CELL_NEXT_T] = t_s
-            s.last_update_t_s = t_s
+            rel = rls_rel_std(rls)
+            if rel <= q.update_rel_std:
+                cells[c, CELL_K_SENT] = kc
+                cells[c, CELL_REL_STD] = rel
+                cells[c, CELL_REPEATS] = q.repeat_count
+                cells[c, CELL_NEXT_T] = t_s
+                s.last_update_t_s = t_s
 
     # --- slave control (Eq. 2) with safety states
     cap = s.in_contact != 0 or (s.plane_valid != 0 and pen > -q.contact_margin_m)
@@ -409,14 +434,13 @@ def top_step(
     if not (math.isfinite(fx) and math.isfinite(fy) and math.isfinite(fz)):
         fx, fy, fz = 0.0, 0.0, 0.0
     fm = math.sqrt(fx * fx + fy * fy + fz * fz)
-    if fm > q.f_max_n:
-        sc = q.f_max_n / fm
-        fx, fy, fz = fx * sc, fy * sc, fz * sc
+    # a branch, not a division every tick: the slave's integration waits for no limit check
+    fx, fy, fz = scale_to_limit(fx, fy, fz, fm, q.f_max_n)
     s.fx, s.fy, s.fz = fx, fy, fz
 
     # --- outgoing: telemetry with echo, model updates (with repeats), video
     s.tele_seq += 1
-    o = outbox[n_out]
+    o = tele[tele_row]
     _clear(o)
     o[M.F_TYPE] = M.MSG_TELEMETRY
     o[M.F_SEQ] = s.tele_seq
@@ -430,7 +454,6 @@ def top_step(
     else:
         o[M.T_ECHO_SEQ] = -1.0
     o[M.T_STATUS] = s.status
-    n_out += 1
 
     if s.plane_valid != 0 and s.plane_repeats > 0 and t_s >= s.plane_next_t_s:
         s.plane_repeats -= 1

@@ -7,6 +7,7 @@ from __future__ import annotations
 import math
 import os
 import signal
+import threading
 import time
 
 import numpy as np
@@ -217,3 +218,55 @@ def test_a_log_block_reaches_a_wrapping_log_entry_by_entry(tmp_path):
                             ("row", None, 1001)]
     assert len(tee.seen) == 8 + 3 + 2 and block.entries == 0
     assert len(M.read_mcap(tmp_path / "t.mcap")["/op/trace"]) == 2
+
+
+def _frame(body: bytes) -> bytes:
+    return len(body).to_bytes(4, "little") + body
+
+
+def test_writer_reads_its_pipe_in_batches_and_at_once_while_behind(monkeypatch):
+    """The writer reads at most every READ_INTERVAL_S while it keeps up (few wake-ups between the
+    stations' ticks), back to back while a read fills its chunk; every frame arrives, in order."""
+    from mdteleop.net import logwriter as W
+
+    reads = []
+    real_read = os.read
+
+    def counted(fd, n):
+        reads.append(time.monotonic())
+        return real_read(fd, n)
+
+    monkeypatch.setattr(W.os, "read", counted)
+    r, w = os.pipe()
+    try:
+        def trickle():  # a station handing over a frame every 2 ms for 0.3 s
+            for i in range(150):
+                os.write(w, _frame(b"t%03d" % i))
+                time.sleep(0.002)
+            os.close(w)
+
+        th = threading.Thread(target=trickle)
+        th.start()
+        got = list(W._frames(r, chunk=1 << 16, interval_s=0.05))
+        th.join()
+        assert got == [b"t%03d" % i for i in range(150)]
+        gaps = np.diff(reads)
+        assert len(reads) <= 12  # ~0.3 s / 50 ms + the end-of-file read, not one read per hand-over (150)
+        assert gaps.min() >= 0.045  # never two reads closer than the interval while keeping up
+    finally:
+        os.close(r)
+
+    reads.clear()
+    r, w = os.pipe()
+    try:
+        bodies = [bytes([i % 256]) * 1000 for i in range(60)]  # 60 kB queued at once: behind, chunk of 4 kB
+        data = b"".join(_frame(b) for b in bodies)
+        writer = threading.Thread(target=lambda: (os.write(w, data), os.close(w)))
+        writer.start()
+        t0 = time.monotonic()
+        got = list(W._frames(r, chunk=4096, interval_s=0.05))
+        writer.join()
+        assert got == bodies
+        assert len(reads) >= 15 and time.monotonic() - t0 < 0.5  # full chunks: read on at once, not every 50 ms
+    finally:
+        os.close(r)

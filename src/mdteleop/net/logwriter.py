@@ -8,6 +8,13 @@ them with :class:`~mdteleop.net.mcaplog.McapLogger` to the already open file des
 the parent is killed. Termination signals are ignored: only the parent's end decides when
 the file is finished. The frames come from the parent process only (a pipe it created),
 never from the network.
+
+The writer reads its pipe at most every :data:`READ_INTERVAL_S` (and at once again while a read
+fills the chunk, i.e. while it is behind): it runs in few long stretches instead of waking up
+for every hand-over of the stations' queues. On a machine whose cores are shared with the
+real-time loops every wake-up of another process between two ticks costs the next tick: the
+tick's code and data are no longer in the core's caches (measured with the three-process
+benchmark, docs/runtime.md "Three processes on two cores").
 """
 
 from __future__ import annotations
@@ -18,20 +25,36 @@ import pickle
 import signal
 import struct
 import sys
+import time
 
 FRAME_SIZE = 4  # the little-endian u32 length prefix of every frame (mcaplog.FRAME)
+# [s] shortest time between two reads of the pipe. Bound: what the stations log in this time
+# must fit the pipe (1 MiB where F_SETPIPE_SZ is granted, else 64 KiB) or the parent's queue
+# (ProcessLogger: 16 MiB by default), which take it without blocking: a 4 kHz station logs ~0.4 MB/s,
+# 20 kB in 50 ms. A writer that is behind reads again at once (see _frames), and the end of the
+# file comes at most this much later.
+READ_INTERVAL_S = 0.05
 
 
-def _frames(fd: int, chunk: int = 1 << 20):
+def _frames(fd: int, chunk: int = 1 << 20, interval_s: float = READ_INTERVAL_S):
     """The frames' bodies in the order written, read from ``fd`` in chunks of up to ``chunk``
     bytes (whatever the pipe holds: one read per batch of the parent's queue, not two per
-    frame); ends at end-of-file (a frame cut short by the parent's end is dropped)."""
+    frame), at most one read every ``interval_s`` [s] unless the last one filled the chunk;
+    ends at end-of-file (a frame cut short by the parent's end is dropped)."""
     buf = bytearray()
     size = FRAME_SIZE
+    interval_ns = int(interval_s * 1e9)
+    next_ns = 0
     while True:
+        wait_ns = next_ns - time.monotonic_ns()
+        if wait_ns > 0:
+            time.sleep(wait_ns * 1e-9)
+        next_ns = time.monotonic_ns() + interval_ns
         data = os.read(fd, chunk)
         if not data:
             return
+        if len(data) == chunk:
+            next_ns = 0  # behind: the pipe held more than one chunk, read on at once
         buf += data
         off, n = 0, len(buf)
         while off + size <= n:

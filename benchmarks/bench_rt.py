@@ -26,10 +26,13 @@ longest burst (consecutive ticks less than half a period apart: a catch-up burst
 stall would be as long as the stall in ticks), and the CPU each process and log writer
 took during the run (sampled from ``/proc`` on Linux) and their scheduling policies (the
 stations SCHED_FIFO 50, the relay 40, when granted: root or ``CAP_SYS_NICE``/``ulimit -r``).
+Before the processes start, ``--floor SECONDS`` (default 10) runs the loop with a trivial
+callback alone at the same rate: the ticks the host itself makes a loop miss, the floor of
+the stations' figures measured in the same run.
 
     python benchmarks/bench_rt.py [--seconds 3] [--realtime] [--disable-gc] [--log-rate 1000]
                                   [--only TEXT] [--rates 1000,4000] [--split]
-    python benchmarks/bench_rt.py --processes 60 [--rate 4000] [--pin] [--rt-runtime US]
+    python benchmarks/bench_rt.py --processes 60 [--rate 4000] [--pin] [--rt-runtime US] [--floor 10]
 
 ``--realtime`` asks for SCHED_FIFO (needs CAP_SYS_NICE / an rtprio limit); figures from a
 shared or virtual machine include its scheduler stalls. ``--rt-runtime US`` sets the kernel's
@@ -41,6 +44,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import re
 import subprocess
@@ -391,12 +395,29 @@ def _summary_stats(text: str, station: str) -> dict:
     return {}
 
 
-def bench_processes(seconds: float, rate_hz: float, pin: bool = False) -> None:
+def host_floor(seconds: float, rate_hz: float) -> None:
+    """The host's own floor, measured just before the processes start: the loop with a trivial
+    callback (no work, nothing else of ours running) at ``rate_hz`` for ``seconds``, SCHED_FIFO
+    when granted. Its missed ticks are deadlines the machine itself made the loop miss (sleeps
+    that woke past the tolerance: on a virtual machine the timer interrupt can come hundreds of
+    µs late); a station cannot miss fewer."""
+    st = RtLoop(_trivial(None), rate_hz, realtime=True).run(seconds)
+    n = st.ticks + st.missed
+    print(f"host floor: a trivial callback alone at {rate_hz:g} Hz for {seconds:g} s: {st.missed} of {n} ticks missed "
+          f"({100.0 * st.missed / max(1, n):.3f} %), lateness p99 {st.lateness_p99_us:.1f} p99.9 {st.lateness_p999_us:.1f} "
+          f"max {st.lateness_max_us:.0f} us, longest gap {st.gap_max_ms:.2f} ms, SCHED_FIFO {'yes' if st.realtime else 'no'}")
+
+
+def bench_processes(seconds: float, rate_hz: float, pin: bool = False, floor_s: float = 0.0) -> None:
     """``mdteleop top``, ``relay`` and ``op`` as three processes at ``rate_hz`` for one trial of
     ``seconds``, with MCAP logs; prints each station's loop statistics. ``pin``: the OP (with its
-    log writer) on the first CPU, the TOP (with its writer) on the second, the relay on either."""
+    log writer) on the first CPU, the TOP (with its writer) on the second, the relay on either.
+    ``floor_s`` > 0: first :func:`host_floor` for that long."""
     from mdteleop.net.mcaplog import read_mcap
     from mdteleop.net.protocol import keygen
+
+    if floor_s > 0:
+        host_floor(floor_s, rate_hz)
 
     cli = [sys.executable, "-m", "mdteleop.cli.main"]
     with tempfile.TemporaryDirectory() as tmp:
@@ -498,6 +519,9 @@ def main() -> None:
                     help="run top, relay and op as processes for one trial of SECONDS instead")
     ap.add_argument("--rate", type=float, default=RATE_4KHZ, help="control rate of --processes [Hz]")
     ap.add_argument("--pin", action="store_true", help="--processes: OP on the first CPU, TOP on the second")
+    ap.add_argument("--floor", type=float, default=10.0, metavar="SECONDS",
+                    help="--processes: first run a trivial loop alone this long, the host's own missed ticks "
+                         "(0..600 s, 0: not)")
     ap.add_argument("--rt-runtime", type=int, default=None, metavar="US",
                     help="--processes: set /proc/sys/kernel/sched_rt_runtime_us to US (-1: no real-time "
                          "throttling) for the run and restore it afterwards (root)")
@@ -512,9 +536,11 @@ def main() -> None:
         why = RtRuntime.check(a.rt_runtime)
         if why is not None:
             ap.error(why)
+    if not (math.isfinite(a.floor) and 0.0 <= a.floor <= 600.0):
+        ap.error(f"--floor {a.floor:g}: not in 0..600 s")
     if a.processes is not None:
         with RtRuntime(a.rt_runtime):
-            bench_processes(a.processes, a.rate, a.pin)
+            bench_processes(a.processes, a.rate, a.pin, a.floor)
         return
     try:
         rates = [float(r) for r in a.rates.split(",")]

@@ -28,11 +28,12 @@ import sys
 import time
 
 FRAME_SIZE = 4  # the little-endian u32 length prefix of every frame (mcaplog.FRAME)
-# [s] shortest time between two reads of the pipe. Bound: what the stations log in this time
-# must fit the pipe (1 MiB where F_SETPIPE_SZ is granted, else 64 KiB) or the parent's queue
-# (ProcessLogger: 16 MiB by default), which take it without blocking: a 4 kHz station logs ~0.4 MB/s,
-# 20 kB in 50 ms. A writer that is behind reads again at once (see _frames), and the end of the
-# file comes at most this much later.
+# [s] shortest time between two reads of the pipe while the writer keeps up. Bound: the writer
+# takes at least one pipe's capacity per interval (a full 1 MiB chunk is read on at once), 20 MB/s
+# with the 1 MiB pipe ProcessLogger asks for, 1.3 MB/s with the kernel's 64 KiB default, against
+# ~0.4 MB/s (20 kB per interval) that a 4 kHz station logs; between two reads the parent's bounded
+# queue (16 MiB by default) holds what the pipe does not, without blocking. The end of the file
+# comes at most this much after the parent's end.
 READ_INTERVAL_S = 0.05
 
 

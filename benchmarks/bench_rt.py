@@ -12,8 +12,11 @@ the missed ticks and the step cost of the loop running
   sealing, station, simulated side, bookkeeping; no log) connected over loopback in one
   loop, i.e. the sum of what the two processes do per tick;
 * the same with each runtime's MCAP log on (``ProcessLogger``, per-tick topics at
-  ``--log-rate``, default the CLI's 1000 Hz), each runtime's tick timed on its own: the
-  per-tick cost of each process;
+  ``--log-rate``, default the CLI's 1000 Hz), each runtime's tick timed on its own. In one
+  loop the runtime that ticks second finds the code and data of the link and the cipher
+  (which both run) still in the caches: its figure is lower than its own process's;
+* the same two runtimes each in a process of its own with its own loop and log (as ``mdteleop
+  op`` / ``mdteleop top``, without the relay): the per-tick cost of each process;
 
 then the per-call cost of sealing and opening a typical DATA datagram (one COMMAND row, and
 one TELEMETRY plus one STIFFNESS row).
@@ -120,6 +123,11 @@ def _runtimes(sc):
     return tick
 
 
+def _logged_scenario(sc):
+    """``sc`` as one long trial (a press held for a minute): the costs are those of a running trial."""
+    return sc.model_copy(update={"max_duration_s": 120.0, "operator": sc.operator.model_copy(update={"press_time_s": 60.0})})
+
+
 class _Logged:
     """Both runtimes over loopback, each with its MCAP log (a ``ProcessLogger``, as ``mdteleop
     top/op --log``); each runtime's tick is timed on its own (the per-process cost)."""
@@ -130,8 +138,7 @@ class _Logged:
     def __init__(self, sc) -> None:
         from mdteleop.net.mcaplog import ProcessLogger
 
-        # one long trial (a press held for a minute): the costs are those of a running trial
-        sc = sc.model_copy(update={"max_duration_s": 120.0, "operator": sc.operator.model_copy(update={"press_time_s": 60.0})})
+        sc = _logged_scenario(sc)
 
         self.dir = tempfile.TemporaryDirectory()
         quiet = open(os.devnull, "w")  # noqa: SIM115
@@ -209,12 +216,116 @@ class _Logged:
         self.dir.cleanup()
 
 
+def _timed(tick, rate_hz: float, skip_s: float, out: list):
+    """``tick`` with its wall and thread-CPU time [ns] appended to ``out`` as pairs, from ``skip_s`` [s] of
+    loop time on (the connection, the clock synchronisation and the arming come first)."""
+    clock, cpu = time.perf_counter_ns, time.thread_time_ns
+    k_first = int(round(skip_s * rate_hz))
+
+    def timed(t_s: float, k: int) -> bool:
+        a, ca = clock(), cpu()
+        keep = tick(t_s, k)
+        if k >= k_first:
+            out.append((clock() - a, cpu() - ca))
+        return keep
+
+    return timed
+
+
+def _top_process(conn, sc_json: str, seconds: float, skip_s: float, log_rate_hz: float, log_path: str,
+                 realtime: bool, disable_gc: bool) -> None:
+    """The TOP of :func:`bench_own_processes`, in a process of its own: its runtime with its MCAP log,
+    looping for ``seconds`` [s] once the parent says go; sends back its tick costs and log counts."""
+    from mdteleop.net.mcaplog import ProcessLogger
+
+    sc = Scenario.model_validate_json(sc_json)
+    warm_up_stations(sc, op=False, top=True)
+    log = ProcessLogger(Path(log_path), station="top")
+    quiet = open(os.devnull, "w")  # noqa: SIM115
+    top = TopRuntime(sc, bytes(32), "127.0.0.1:0", log=log, log_rate_hz=log_rate_hz,
+                     reporter=Reporter("top", log, stream=quiet))
+    conn.send(top.address)
+    conn.recv()  # go
+    cost: list = []
+    st = RtLoop(_timed(top.tick, sc.rate_hz, skip_s, cost), sc.rate_hz, realtime=realtime, disable_gc=disable_gc).run(seconds)
+    log.close()
+    conn.send((np.asarray(cost, dtype=np.int64), st.ticks, st.missed, log.messages, log.dropped))
+    top.close()
+
+
+class _OwnProcesses:
+    """Marker of the loop case :func:`bench_own_processes` (run by ``bench_loop``)."""
+
+
+def _cost_line(name: str, cost: np.ndarray) -> str:
+    a = cost.reshape(-1, 2) * 1e-3
+    w, u = a[:, 0], a[:, 1]
+    return (f"  {name:3s} tick cost [us]  wall p50 {np.percentile(w, 50):8.2f}  p99 {np.percentile(w, 99):8.2f}  "
+            f"max {w.max():9.1f};  CPU p50 {np.percentile(u, 50):8.2f}  p99 {np.percentile(u, 99):8.2f}")
+
+
+def bench_own_processes(rate_hz: float, seconds: float, realtime: bool, disable_gc: bool) -> None:
+    """The OP and TOP runtimes each in a process of its own (as ``mdteleop op`` and ``mdteleop top``
+    run) over loopback, each with its MCAP log and its own real-time loop at ``rate_hz``; prints
+    each one's tick cost from its second second on.
+
+    In the one-loop case (:class:`_Logged`) the runtime that ticks second finds the link's and
+    the cipher's code and data in the caches where the first one left them (both run the same
+    ``Link.service`` / ``send_rows``); in its own process, a runtime's tick always follows its
+    own loop's sleep, as in a deployment."""
+    import multiprocessing as mp
+
+    from mdteleop.net.mcaplog import ProcessLogger
+
+    sc = _logged_scenario(Scenario.model_validate({"rate_hz": rate_hz, "world": {"fps": 1000}}))
+    lr = min(_Logged.log_rate_hz, sc.rate_hz)
+    skip_s = 1.0
+    ctx = mp.get_context("spawn")
+    with tempfile.TemporaryDirectory() as tmp:
+        d = Path(tmp)
+        here, there = ctx.Pipe()
+        child = ctx.Process(target=_top_process, args=(there, sc.model_dump_json(), seconds + skip_s, skip_s, lr,
+                                                       str(d / "top.mcap"), realtime, disable_gc))
+        child.start()
+        try:
+            if not here.poll(120.0):
+                raise SystemExit("the TOP process did not start")
+            top_address = here.recv()
+            log = ProcessLogger(d / "op.mcap", station="op")
+            quiet = open(os.devnull, "w")  # noqa: SIM115
+            op = OpRuntime(sc, bytes(32), top_address, log=log, log_rate_hz=lr, reporter=Reporter("op", log, stream=quiet))
+            cost: list = []
+            here.send("go")
+            st = RtLoop(_timed(op.tick, sc.rate_hz, skip_s, cost), sc.rate_hz, realtime=realtime,
+                        disable_gc=disable_gc).run(seconds + skip_s)
+            log.close()
+            phase = op.phase_name
+            op.close()
+            if not here.poll(60.0):
+                raise SystemExit("the TOP process sent no result")
+            top_cost, top_ticks, top_missed, top_messages, top_dropped = here.recv()
+        finally:
+            child.join(30.0)
+            if child.is_alive():
+                child.terminate()
+    print(f"OP and TOP runtimes in processes of their own (loopback, MCAP logs) at {rate_hz:4.0f} Hz for "
+          f"{seconds + skip_s:g} s, timed from {skip_s:g} s: OP {st.missed} of {st.ticks + st.missed} ticks missed, "
+          f"TOP {top_missed} of {top_ticks + top_missed}; phase {phase}")
+    print(_cost_line("OP", np.asarray(cost, dtype=np.int64)))
+    print(_cost_line("TOP", top_cost))
+    print(f"  log messages: TOP {top_messages}, OP {log.messages}; dropped TOP {top_dropped}, OP {log.dropped}")
+
+
 CASES = {"trivial callback": _trivial, "OP station + simulated operator": _op_side,
          "TOP station + simulated world": _top_side, "OP + TOP runtime ticks (loopback)": _runtimes,
-         "OP + TOP runtime ticks with MCAP logs (loopback)": _Logged}
+         "OP + TOP runtime ticks with MCAP logs (loopback)": _Logged,
+         "OP and TOP runtimes with MCAP logs, each in its own process (loopback)": _OwnProcesses}
 
 
 def bench_loop(name: str, rate_hz: float, seconds: float, realtime: bool, disable_gc: bool) -> None:
+    if CASES[name] is _OwnProcesses:
+        bench_own_processes(rate_hz, seconds, realtime, disable_gc)
+        return
     sc = Scenario.model_validate({"rate_hz": rate_hz, "world": {"fps": 1000}})
     tick = CASES[name](sc)
     for k in range(20):  # first calls (compilation or cache load) outside the timing

@@ -57,7 +57,7 @@ import numpy as np
 from mdteleop.config import Scenario
 from mdteleop.core.messages import Command, StiffnessUpdate, Telemetry
 from mdteleop.net import protocol as P
-from mdteleop.rt.common import Reporter, warm_up_stations
+from mdteleop.rt.common import LoopDriver, Reporter, warm_up_stations
 from mdteleop.rt.loop import RATE_1KHZ, RATE_4KHZ, RtLoop
 from mdteleop.rt.op import OpRuntime
 from mdteleop.rt.top import TopRuntime
@@ -216,24 +216,29 @@ class _Logged:
         self.dir.cleanup()
 
 
-def _timed(tick, rate_hz: float, skip_s: float, out: list):
-    """``tick`` with its wall and thread-CPU time [ns] appended to ``out`` as pairs, from ``skip_s`` [s] of
-    loop time on (the connection, the clock synchronisation and the arming come first)."""
+def _timed(tick, rate_hz: float, skip_s: float, out: list, link=None):
+    """``tick`` with its wall and thread-CPU time and the time of ``link``'s calls in it [ns] (0
+    without ``link``; see ``_Logged._time_link``) appended to ``out`` as triples, from ``skip_s``
+    [s] of loop time on (the connection, the clock synchronisation and the arming come first)."""
     clock, cpu = time.perf_counter_ns, time.thread_time_ns
     k_first = int(round(skip_s * rate_hz))
+    acc = [0]
+    if link is not None:
+        _Logged._time_link(link, acc)
 
     def timed(t_s: float, k: int) -> bool:
         a, ca = clock(), cpu()
         keep = tick(t_s, k)
         if k >= k_first:
-            out.append((clock() - a, cpu() - ca))
+            out.append((clock() - a, cpu() - ca, acc[0]))
+        acc[0] = 0
         return keep
 
     return timed
 
 
 def _top_process(conn, sc_json: str, seconds: float, skip_s: float, log_rate_hz: float, log_path: str,
-                 realtime: bool, disable_gc: bool) -> None:
+                 realtime: bool, split: bool) -> None:
     """The TOP of :func:`bench_own_processes`, in a process of its own: its runtime with its MCAP log,
     looping for ``seconds`` [s] once the parent says go; sends back its tick costs and log counts."""
     from mdteleop.net.mcaplog import ProcessLogger
@@ -247,7 +252,8 @@ def _top_process(conn, sc_json: str, seconds: float, skip_s: float, log_rate_hz:
     conn.send(top.address)
     conn.recv()  # go
     cost: list = []
-    st = RtLoop(_timed(top.tick, sc.rate_hz, skip_s, cost), sc.rate_hz, realtime=realtime, disable_gc=disable_gc).run(seconds)
+    drv = LoopDriver("top", sc.rate_hz, top.reporter, log, realtime=realtime)  # the runtime's own loop conventions
+    st = drv.run(_timed(top.tick, sc.rate_hz, skip_s, cost, top.link if split else None), seconds, on_end=top.flush_log)
     log.close()
     conn.send((np.asarray(cost, dtype=np.int64), st.ticks, st.missed, log.messages, log.dropped))
     top.close()
@@ -257,17 +263,25 @@ class _OwnProcesses:
     """Marker of the loop case :func:`bench_own_processes` (run by ``bench_loop``)."""
 
 
-def _cost_line(name: str, cost: np.ndarray) -> str:
-    a = cost.reshape(-1, 2) * 1e-3
-    w, u = a[:, 0], a[:, 1]
-    return (f"  {name:3s} tick cost [us]  wall p50 {np.percentile(w, 50):8.2f}  p99 {np.percentile(w, 99):8.2f}  "
+def _cost_lines(name: str, cost: np.ndarray) -> str:
+    """The tick cost line(s) of :func:`_timed`'s triples [ns], as ``_Logged.report`` prints them."""
+    a = cost.reshape(-1, 3) * 1e-3
+    w, u, lk = a[:, 0], a[:, 1], a[:, 2]
+    text = (f"  {name:3s} tick cost [us]  wall p50 {np.percentile(w, 50):8.2f}  p99 {np.percentile(w, 99):8.2f}  "
             f"max {w.max():9.1f};  CPU p50 {np.percentile(u, 50):8.2f}  p99 {np.percentile(u, 99):8.2f}")
+    if lk.any():  # --split
+        rest = w - lk
+        text += (f"\n      of which link p50 {np.percentile(lk, 50):8.2f} mean {lk.mean():8.2f};  non-link "
+                 f"p50 {np.percentile(rest, 50):8.2f} mean {rest.mean():8.2f}  p99 {np.percentile(rest, 99):8.2f}")
+    return text
 
 
-def bench_own_processes(rate_hz: float, seconds: float, realtime: bool, disable_gc: bool) -> None:
+def bench_own_processes(rate_hz: float, seconds: float, realtime: bool) -> None:
     """The OP and TOP runtimes each in a process of its own (as ``mdteleop op`` and ``mdteleop top``
-    run) over loopback, each with its MCAP log and its own real-time loop at ``rate_hz``; prints
-    each one's tick cost from its second second on.
+    run) over loopback, each with its MCAP log and its own real-time loop at ``rate_hz`` run by
+    the runtimes' :class:`~mdteleop.rt.common.LoopDriver` (so the garbage collector is frozen,
+    not off: ``--disable-gc`` does not apply); prints each one's tick cost from its second
+    second on (with ``--split`` also the link's part, as in the one-loop case).
 
     In the one-loop case (:class:`_Logged`) the runtime that ticks second finds the link's and
     the cipher's code and data in the caches where the first one left them (both run the same
@@ -285,7 +299,7 @@ def bench_own_processes(rate_hz: float, seconds: float, realtime: bool, disable_
         d = Path(tmp)
         here, there = ctx.Pipe()
         child = ctx.Process(target=_top_process, args=(there, sc.model_dump_json(), seconds + skip_s, skip_s, lr,
-                                                       str(d / "top.mcap"), realtime, disable_gc))
+                                                       str(d / "top.mcap"), realtime, _Logged.split))
         child.start()
         try:
             if not here.poll(120.0):
@@ -296,8 +310,9 @@ def bench_own_processes(rate_hz: float, seconds: float, realtime: bool, disable_
             op = OpRuntime(sc, bytes(32), top_address, log=log, log_rate_hz=lr, reporter=Reporter("op", log, stream=quiet))
             cost: list = []
             here.send("go")
-            st = RtLoop(_timed(op.tick, sc.rate_hz, skip_s, cost), sc.rate_hz, realtime=realtime,
-                        disable_gc=disable_gc).run(seconds + skip_s)
+            drv = LoopDriver("op", sc.rate_hz, op.reporter, log, realtime=realtime)
+            st = drv.run(_timed(op.tick, sc.rate_hz, skip_s, cost, op.link if _Logged.split else None), seconds + skip_s,
+                         on_end=op.flush_log)
             log.close()
             phase = op.phase_name
             op.close()
@@ -311,8 +326,8 @@ def bench_own_processes(rate_hz: float, seconds: float, realtime: bool, disable_
     print(f"OP and TOP runtimes in processes of their own (loopback, MCAP logs) at {rate_hz:4.0f} Hz for "
           f"{seconds + skip_s:g} s, timed from {skip_s:g} s: OP {st.missed} of {st.ticks + st.missed} ticks missed, "
           f"TOP {top_missed} of {top_ticks + top_missed}; phase {phase}")
-    print(_cost_line("OP", np.asarray(cost, dtype=np.int64)))
-    print(_cost_line("TOP", top_cost))
+    print(_cost_lines("OP", np.asarray(cost, dtype=np.int64)))
+    print(_cost_lines("TOP", top_cost))
     print(f"  log messages: TOP {top_messages}, OP {log.messages}; dropped TOP {top_dropped}, OP {log.dropped}")
 
 
@@ -324,7 +339,7 @@ CASES = {"trivial callback": _trivial, "OP station + simulated operator": _op_si
 
 def bench_loop(name: str, rate_hz: float, seconds: float, realtime: bool, disable_gc: bool) -> None:
     if CASES[name] is _OwnProcesses:
-        bench_own_processes(rate_hz, seconds, realtime, disable_gc)
+        bench_own_processes(rate_hz, seconds, realtime)
         return
     sc = Scenario.model_validate({"rate_hz": rate_hz, "world": {"fps": 1000}})
     tick = CASES[name](sc)
@@ -613,7 +628,7 @@ def main() -> None:
                     help="--processes: set /proc/sys/kernel/sched_rt_runtime_us to US (-1: no real-time "
                          "throttling) for the run and restore it afterwards (root)")
     ap.add_argument("--only", default=None, help="run only the loop cases whose name contains this text")
-    ap.add_argument("--split", action="store_true", help="logged case: also time the link calls of each tick and "
+    ap.add_argument("--split", action="store_true", help="logged cases: also time the link calls of each tick and "
                     "print the link and non-link parts (the timers add ~0.6 us per tick)")
     ap.add_argument("--rates", default="1000,4000", help="loop cases' rates, comma-separated, each 1000 or 4000 [Hz]")
     a = ap.parse_args()

@@ -10,7 +10,11 @@ and the totals; for the report also the CPU seconds of this process and of the p
 that draw the figures (forked, two on two cores), whose sum over the wall time says how
 busy the cores were. The first report pays the import of matplotlib (about 0.3 s), the
 first Experiment-B report that of scipy.stats (about 0.5 s): a CLI run of one experiment
-pays them too. Targets on a 2-core machine: both sweeps together within 4 s wall, both
+pays them too. Each report is of one experiment alone, as the CLI writes it, so the
+Experiment-B line is the case of ``report.markdown._Later``: the B figure's tasks start
+building it before scipy.stats is imported and get its p-values through pipes (a report of
+B alone measured 1.58 s median with it, 1.76 s with the p-values computed before the tasks
+start; 13 alternating runs each). Targets on a 2-core machine: both sweeps together within 4 s wall, both
 figures-and-report steps together within 2 s.
 
 ``--profile`` also splits the per-trial cost, serially in this process, over a sample of

@@ -358,3 +358,22 @@ def test_trial_seeds_drive_results(tmp_path):
     assert df["seed"].nunique() == 2
     assert df["asynchrony_s"].nunique() == 2
     assert np.all(df["seed"].to_numpy() >= 0)
+
+
+def test_sweep_without_progress_bar_does_not_import_rich(tmp_path):
+    # rich costs ~40 ms to import before the first trial; a sweep without a bar needs none
+    code = textwrap.dedent(f"""
+        import sys
+        sys.path.insert(0, {str(Path(__file__).parent)!r})
+        from synthetic_trial import synthetic_trial
+        from mdteleop.experiments.protocols import experiment_a_conditions
+        from mdteleop.experiments.sweep import run_sweep
+        conds = experiment_a_conditions(1, delays_s=(0.2,), velocities_m_per_s=(0.2,),
+                                        limits_m=(0.0, 0.03))
+        frame = run_sweep(conds, synthetic_trial, {str(tmp_path)!r}, progress=False)
+        assert len(frame) == len(conds), len(frame)
+        print("rich" in sys.modules)
+    """)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True)
+    assert out.stdout.strip() == "False"

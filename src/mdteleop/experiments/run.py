@@ -377,6 +377,8 @@ class ExperimentRun:
 
 def _done_count(out_dir: Path, conditions: list[dict[str, Any]]) -> int:
     done = finished_trial_ids(out_dir)
+    if not done:  # a new run: no condition needs its id (hashing them all costs 25 us each)
+        return 0
     return sum(trial_id(c) in done for c in conditions)
 
 

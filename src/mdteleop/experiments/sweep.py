@@ -435,6 +435,9 @@ def _compact(parts: Path, sources: Mapping[Path, pd.DataFrame], frame: pd.DataFr
 
 @contextmanager
 def _progress_bar(total: int, done: int, enabled: bool) -> Iterator[Callable[[int], None]]:
+    if not enabled:  # no bar: rich's import (about 40 ms, before any trial) is not needed
+        yield lambda n: None
+        return
     from rich.console import Console
     from rich.progress import (
         BarColumn,
@@ -446,7 +449,7 @@ def _progress_bar(total: int, done: int, enabled: bool) -> Iterator[Callable[[in
     )
 
     console = Console(stderr=True)
-    show = enabled and console.is_terminal
+    show = console.is_terminal
     with Progress(
         TextColumn("[bold]trials"),
         BarColumn(),

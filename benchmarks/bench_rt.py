@@ -220,12 +220,13 @@ class _Logged:
         self.dir.cleanup()
 
 
-def _timed(tick, rate_hz: float, skip_s: float, out: list, link=None):
+def _timed(tick, rate_hz: float, skip_s: float, out: list, link=None, until_s: float = float("inf")):
     """``tick`` with its wall and thread-CPU time and the time of ``link``'s calls in it [ns] (0
     without ``link``; see ``_Logged._time_link``) appended to ``out`` as triples, from ``skip_s``
     [s] of loop time on (the connection, the clock synchronisation and the arming come first)."""
     clock, cpu = time.perf_counter_ns, time.thread_time_ns
     k_first = int(round(skip_s * rate_hz))
+    k_end = until_s * rate_hz  # ticks from until_s [s] of loop time on are not timed
     acc = [0]
     if link is not None:
         _Logged._time_link(link, acc)
@@ -233,12 +234,15 @@ def _timed(tick, rate_hz: float, skip_s: float, out: list, link=None):
     def timed(t_s: float, k: int) -> bool:
         a, ca = clock(), cpu()
         keep = tick(t_s, k)
-        if k >= k_first:
+        if k_first <= k < k_end:
             out.append((clock() - a, cpu() - ca, acc[0]))
         acc[0] = 0
         return keep
 
     return timed
+
+
+TOP_MARGIN_S = 2.0  # bench_own_processes: the TOP's loop outlasts the OP's by this much [s]
 
 
 def _top_process(conn, sc_json: str, seconds: float, skip_s: float, log_rate_hz: float, log_path: str,
@@ -257,7 +261,10 @@ def _top_process(conn, sc_json: str, seconds: float, skip_s: float, log_rate_hz:
     conn.recv()  # go
     cost: list = []
     drv = LoopDriver("top", sc.rate_hz, top.reporter, log, realtime=realtime)  # the runtime's own loop conventions
-    st = drv.run(_timed(top.tick, sc.rate_hz, skip_s, cost, top.link if split else None), seconds, on_end=top.flush_log)
+    # the TOP loops TOP_MARGIN_S longer than it is timed: the OP starts its loop after the TOP
+    # (it connects, then says go) and must not see the TOP end the session before its own end
+    st = drv.run(_timed(top.tick, sc.rate_hz, skip_s, cost, top.link if split else None, until_s=seconds),
+                 seconds + TOP_MARGIN_S, on_end=top.flush_log)
     log.close()
     conn.send((np.asarray(cost, dtype=np.int64), st.ticks, st.missed, log.messages, log.dropped))
     top.close()

@@ -344,3 +344,15 @@ def test_a_wall_clock_step_does_not_release_early(net, monkeypatch, step_s):
     for d in _delays(net, relay):
         assert 0.020 <= d < 0.020 + 0.010, d
     assert relay.stats.forward.mean_delay_s == pytest.approx(0.020, abs=1e-6)
+
+
+def test_the_relay_starts_without_the_wire_protocol():
+    """The relay forwards datagrams unopened: importing it (and the CLI's relay command) must not pull
+    in numpy, numba's row codec or the cipher, which cost ~0.7 s of CPU at every start."""
+    import subprocess
+    import sys
+
+    code = ("import sys; import mdteleop.net.relay, mdteleop.cli.net_cmds; "
+            "print(sorted(m for m in ('numpy', 'numba', 'cryptography', 'mdteleop.net.protocol') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]"

@@ -113,7 +113,7 @@ def _key(path: Path | None) -> bytes:
 
 
 def _address(text: str | None, flag: str, *, destination: bool = False):
-    from mdteleop.net.udp import parse_hostport
+    from mdteleop.net.address import parse_hostport
 
     if text is None:
         raise _Bad(f"{flag} HOST:PORT is required")

@@ -35,7 +35,7 @@ from collections import deque
 from dataclasses import asdict, dataclass, field
 from typing import Callable, TextIO
 
-from mdteleop.net.udp import Address, parse_hostport
+from mdteleop.net.address import Address, parse_hostport
 
 MAX_UDP = 65535
 RELEASE_SLACK_S = 250e-6  # [s] default lateness allowed to a release (one 4 kHz period), see Relay

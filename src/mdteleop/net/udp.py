@@ -19,6 +19,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+# re-exported: the address parsing lives in a module that needs neither numpy nor the cipher
+from mdteleop.net.address import Address, parse_hostport
 from mdteleop.net.protocol import (
     MAX_DATAGRAM,
     REJECT_REASONS,
@@ -28,35 +30,6 @@ from mdteleop.net.protocol import (
     Packet,
     Sealer,
 )
-
-Address = tuple[str, int]
-
-
-def parse_hostport(text: str | Address, *, what: str = "address") -> Address:
-    """``"HOST:PORT"`` (IPv6 as ``"[::1]:PORT"``) or a (host, port) tuple -> (host, port).
-
-    ``ValueError`` naming the bad value when the port is missing or not in 0..65535.
-    """
-    if isinstance(text, tuple):
-        host, port = text
-    else:
-        s = str(text).strip()
-        if s.startswith("["):
-            host, sep, rest = s[1:].partition("]")
-            if not sep or not rest.startswith(":"):
-                raise ValueError(f"{what} {text!r} is not [HOST]:PORT")
-            port_s = rest[1:]
-        else:
-            host, sep, port_s = s.rpartition(":")
-            if not sep:
-                raise ValueError(f"{what} {text!r} is not HOST:PORT")
-        try:
-            port = int(port_s)
-        except ValueError:
-            raise ValueError(f"{what} {text!r}: port {port_s!r} is not a number") from None
-    if not isinstance(port, int) or not 0 <= port <= 65535:
-        raise ValueError(f"{what} {text!r}: port {port} not in 0..65535")
-    return (host or "0.0.0.0"), port
 
 
 def _family(host: str) -> int:

@@ -25,7 +25,7 @@ KEEP_RECENT = 16
 RECENT_S = 2 * 86400.0
 COMPILED = ("core", "stations", "sim")  # the subpackages whose functions numba compiles
 # ... and the modules elsewhere that hold compiled functions (the MuJoCo remote side; the real-time
-# runtime's compiled ticks, which inline station and simulator kernels, and rt.common.limit_force):
+# runtime's compiled ticks, which inline station and simulator kernels, and their force limit):
 # keyed by file, so that editing the rest of rt/ does not recompile everything
 COMPILED_MODULES = ("rt/common.py", "rt/optick.py", "rt/toptick.py", "mujoco/control.py", "mujoco/world.py",
                     "net/rowcodec.py")

@@ -11,8 +11,8 @@ import numpy as np
 from mdteleop.config import Scenario
 from mdteleop.core import messages as M
 from mdteleop.core.messages import Command, PlaneUpdate, StiffnessUpdate, Telemetry, VideoFrame
+from mdteleop.core.rendering import limit_force
 from mdteleop.rt import optick as T
-from mdteleop.rt.common import limit_force
 from mdteleop.rt.trial import LinkTally, ModelTracker, OpRecorder
 from mdteleop.sim import runner as R
 from mdteleop.sim.sides import OperatorSide

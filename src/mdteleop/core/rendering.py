@@ -43,10 +43,22 @@ def render_plane(
     return fn * nx, fn * ny, fn * nz, pen
 
 
-@njit(cache=True, error_model="numpy")
+# inlined: the slave's, the device's and the TOP's force limits, on the loop's latency chain
+@njit(cache=True, error_model="numpy", inline="always")
 def saturate3(fx: float, fy: float, fz: float, f_max_n: float) -> tuple[float, float, float]:
     """Scale a force vector to at most ``f_max_n`` [N]; non-finite -> zero."""
     m = math.sqrt(fx * fx + fy * fy + fz * fz)
     if not math.isfinite(m):
         return 0.0, 0.0, 0.0
     return scale_to_limit(fx, fy, fz, m, f_max_n)  # a branch, not a division every tick
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def limit_force(fx: float, fy: float, fz: float, f_max_n: float) -> tuple[float, float, float]:
+    """The force (fx, fy, fz) [N] with a non-finite component replaced by the zero vector and the
+    norm limited to ``f_max_n`` [N]: what an actuator or a device may be given (the TOP's output,
+    the runtime's device and actuator commands). Compiled and inlined; callable from Python too."""
+    if not (math.isfinite(fx) and math.isfinite(fy) and math.isfinite(fz)):
+        return 0.0, 0.0, 0.0
+    # a branch, not a division every tick: what uses the force waits for no limit check
+    return scale_to_limit(fx, fy, fz, math.sqrt(fx * fx + fy * fy + fz * fz), f_max_n)

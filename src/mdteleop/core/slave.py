@@ -12,11 +12,9 @@ switches to force control only at contact).
 
 from __future__ import annotations
 
-import math
-
 from numba import njit
 
-from mdteleop.core.hints import scale_to_limit
+from mdteleop.core.rendering import saturate3
 
 
 @njit(cache=True, error_model="numpy")
@@ -55,7 +53,4 @@ def slave_force(
     fx -= fmn * nx
     fy -= fmn * ny
     fz -= fmn * nz
-    m = math.sqrt(fx * fx + fy * fy + fz * fz)
-    if not math.isfinite(m):
-        return 0.0, 0.0, 0.0
-    return scale_to_limit(fx, fy, fz, m, f_max_n)  # a branch, not a division every tick
+    return saturate3(fx, fy, fz, f_max_n)

@@ -56,20 +56,6 @@ TRIAL_SCHEMA = {
 
 
 @njit(cache=True, error_model="numpy", inline="always")
-def limit_force(fx: float, fy: float, fz: float, f_max_n: float) -> Vec3:
-    """The force (fx, fy, fz) [N] with a non-finite component replaced by the zero vector and the
-    norm limited to ``f_max_n`` [N]: what an actuator or a device may be given. Compiled, so the OP's
-    and the TOP's compiled ticks inline it; callable from Python too (the one implementation)."""
-    if not (math.isfinite(fx) and math.isfinite(fy) and math.isfinite(fz)):
-        return 0.0, 0.0, 0.0
-    n = math.sqrt(fx * fx + fy * fy + fz * fz)
-    if n > f_max_n:
-        s = f_max_n / n
-        return fx * s, fy * s, fz * s
-    return fx, fy, fz
-
-
-@njit(cache=True, error_model="numpy", inline="always")
 def keep_finite_rows(rows, n: int) -> int:
     """Move the first ``n`` rows of ``rows`` (n, MSG_LEN) that hold only finite values to its
     front, in their order, and return how many they are: the wire protocol refuses NaN/Inf, so

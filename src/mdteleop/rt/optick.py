@@ -28,7 +28,8 @@ from numba import njit, types
 from numba.experimental import structref
 
 from mdteleop.core import messages as M
-from mdteleop.rt.common import block_arrays, keep_finite_rows, limit_force, log_half_full, log_row
+from mdteleop.core.rendering import limit_force
+from mdteleop.rt.common import block_arrays, keep_finite_rows, log_half_full, log_row
 from mdteleop.sim import operator as O
 from mdteleop.stations import op as OPS
 from mdteleop.stations import top as TOPS

@@ -31,7 +31,8 @@ from numba import njit, types
 from numba.experimental import structref
 
 from mdteleop.core import messages as M
-from mdteleop.rt.common import block_arrays, keep_finite_rows, limit_force, log_entry, log_half_full, log_row
+from mdteleop.core.rendering import limit_force
+from mdteleop.rt.common import block_arrays, keep_finite_rows, log_entry, log_half_full, log_row
 from mdteleop.sim import world as W
 from mdteleop.stations import top as TOPS
 

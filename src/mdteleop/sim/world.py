@@ -25,9 +25,9 @@ from numba import njit
 from mdteleop.core import messages as M
 from mdteleop.core.filters import lowpass_alpha
 from mdteleop.core.geometry import plane_basis, plane_coords_in, ray_plane
-from mdteleop.core.hints import scale_to_limit
 from mdteleop.core.model import cell_index
 from mdteleop.core.records import make_record
+from mdteleop.core.rendering import saturate3
 from mdteleop.core.ring import ring_next, ring_wrap
 from mdteleop.sim.rng import draw_normal
 
@@ -281,11 +281,7 @@ def device_integrate(s, q, fmx: float, fmy: float, fmz: float, fhx: float, fhy: 
     half-width ``dev_workspace_m`` around its start, and reports its position quantised
     to ``dev_resolution_m`` with a low-pass-filtered finite-difference velocity.
     """
-    m = math.sqrt(fmx * fmx + fmy * fmy + fmz * fmz)
-    if not math.isfinite(m):
-        fmx, fmy, fmz, m = 0.0, 0.0, 0.0, 0.0
-    # a branch, not a division every tick: the integration waits for no limit check
-    fmx, fmy, fmz = scale_to_limit(fmx, fmy, fmz, m, q.dev_f_max_n)
+    fmx, fmy, fmz = saturate3(fmx, fmy, fmz, q.dev_f_max_n)
     dt = q.dt_s
     im = q.dev_inv_mass
     b = q.dev_b_n_s_per_m

@@ -36,9 +36,9 @@ from mdteleop.core.estimation import (
     rls_update,
 )
 from mdteleop.core.geometry import fit_plane, plane_basis, plane_coords_in
-from mdteleop.core.hints import scale_to_limit
 from mdteleop.core.model import cell_index
 from mdteleop.core.records import copy_record, make_record
+from mdteleop.core.rendering import limit_force
 from mdteleop.core.ring import ring_next
 from mdteleop.core.slave import slave_force
 from mdteleop.stations import fill_inbox
@@ -431,11 +431,7 @@ def top_step_to(
         fx = -q.kd_n_s_per_m * vsx
         fy = -q.kd_n_s_per_m * vsy
         fz = -q.kd_n_s_per_m * vsz
-    if not (math.isfinite(fx) and math.isfinite(fy) and math.isfinite(fz)):
-        fx, fy, fz = 0.0, 0.0, 0.0
-    fm = math.sqrt(fx * fx + fy * fy + fz * fz)
-    # a branch, not a division every tick: the slave's integration waits for no limit check
-    fx, fy, fz = scale_to_limit(fx, fy, fz, fm, q.f_max_n)
+    fx, fy, fz = limit_force(fx, fy, fz, q.f_max_n)
     s.fx, s.fy, s.fz = fx, fy, fz
 
     # --- outgoing: telemetry with echo, model updates (with repeats), video

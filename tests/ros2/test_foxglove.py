@@ -10,6 +10,7 @@ import socket
 import struct
 import time
 
+import numpy as np
 import pytest
 
 pytest.importorskip("foxglove", reason="the 'foxglove' extra is not installed")
@@ -145,3 +146,39 @@ def test_layout_file_is_current_and_names_logged_fields():
         for name, _label, _color in series:
             assert name in fields[topic] and f'"{topic}.{name}"' in text
     assert '"/camera/image"' in text
+
+
+def test_a_log_block_reaches_the_view_entry_by_entry_and_the_log_in_one_call(tmp_path):
+    """``--foxglove`` with a log: a station's LogBlock goes to the view entry by entry and to the log
+    as one block, and the block's dropped entries are counted by the log itself (not on the wrapper,
+    where the log's later drops would be hidden from its watch)."""
+    import math
+
+    from mdteleop.core.messages import Command
+    from mdteleop.net import mcaplog as M
+    from mdteleop.rt.common import log_row
+
+    rows = [Command(i, i * 1e-3, (0.0, 0.01 * math.sin(i), 0.1), (0.0, 0.0, -0.01), (0.0, 0.0, 0.5)).to_row()
+            for i in range(1, 9)]
+    log = M.McapLogger(tmp_path / "t.mcap", station="op")
+    view = FoxgloveView("127.0.0.1", 0, max_rate_hz=1e9)
+    calls = []
+    real = log.write_block
+    log.write_block = lambda b: (calls.append(int(b.fill[M.FILL_ENTRIES])), real(b))
+    tee = TeeLog(log, view)
+    try:
+        block = M.LogBlock(4096)
+        for i, r in enumerate(rows):
+            log_row(block.buf, block.ibuf, block.fill, 0, 1_000 + i, r)
+        block.fill[M.FILL_DROPPED] = 5  # entries a full block refused
+        M.write_block(tee, block)
+        assert calls == [8]  # the log got the block in one call
+        assert view.queued + view.thinned == 8  # the view saw every entry
+        assert log.dropped == 5 and "dropped" not in vars(tee) and tee.dropped == 5
+        assert block.entries == 0 and block.fill[M.FILL_DROPPED] == 0
+        M.write_block(TeeLog(None, view), block)  # a view alone: nothing to hand over, the block stays empty
+        assert view.queued + view.thinned == 8
+    finally:
+        view.close()
+        log.close()
+    np.testing.assert_array_equal(M.read_rows(tmp_path / "t.mcap", "/op/command"), np.array(rows))

@@ -34,6 +34,8 @@ from mdteleop.net.mcaplog import (
     TOPIC_RT_STATS,
     _jsonable,
     message_schema,
+    write_block,
+    write_entries,
 )
 
 DEFAULT_ADDRESS = "127.0.0.1:8765"
@@ -228,6 +230,15 @@ class TeeLog:
         if self.log is not None:
             self.log.write_row(row, log_time_ns, topic)
         self.view.write_row(row, log_time_ns, topic)
+
+    def write_block(self, block) -> None:
+        """A :class:`~mdteleop.net.mcaplog.LogBlock`: its entries to the view, then the block to the
+        log in one call (which empties it and counts its dropped entries), as a log alone takes it."""
+        write_entries(self.view, block)
+        if self.log is not None:
+            write_block(self.log, block)
+        else:
+            block.clear()
 
     def register_record(self, topic: str, schema: dict, fields, fmt: str) -> int:
         self.view.register_record(topic, schema, fields, fmt)

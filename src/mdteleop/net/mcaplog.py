@@ -330,8 +330,13 @@ class McapLogger:
             self.write_row(r, t)
 
     def write_block(self, block: LogBlock) -> None:
-        """Write the entries of a :class:`LogBlock` (encoded here) and empty it."""
-        _write_entries(self, block)
+        """Write the entries of a :class:`LogBlock` (encoded here) and empty it; its dropped
+        entries are counted in :attr:`dropped`."""
+        self.dropped += int(block.fill[FILL_DROPPED])
+        try:
+            write_entries(self, block)
+        finally:
+            block.clear()
 
     def write_stats(self, stats: Any, log_time_ns: int | None = None) -> None:
         """Write a :class:`~mdteleop.rt.loop.LoopStats` (or its dict) on ``/rt/stats``."""
@@ -581,30 +586,32 @@ def _block_items(buf: np.ndarray) -> Iterator[tuple[int, int, list[float]]]:
 
 
 def write_block(log, block: LogBlock) -> None:
-    """Hand ``block``'s entries to ``log`` and empty it: in one call to a logger that takes
-    blocks (:meth:`McapLogger.write_block`, :meth:`ProcessLogger.write_block`), else one
-    ``write_row`` / ``write_record`` per entry (any other log, e.g. a live view, or a log and a
-    view together: a wrapper that hands unknown attributes to its log must not pass the block
-    to the log alone, so only the log's own class is asked)."""
+    """Hand ``block``'s entries to ``log`` and empty it: in one call to a log that takes blocks
+    (:meth:`McapLogger.write_block`, :meth:`ProcessLogger.write_block`, a log with a live view,
+    :meth:`~mdteleop.net.foxglove.TeeLog.write_block`), else one ``write_row`` /
+    ``write_record`` per entry (a live view alone). Only the log's own class is asked: a
+    wrapper that hands unknown attributes to its log must not pass the block to the log alone.
+    The block's dropped entries are counted by the log that takes the block."""
     if getattr(type(log), "write_block", None) is not None:
         log.write_block(block)
         return
-    _write_entries(log, block)
-
-
-def _write_entries(log, block: LogBlock) -> None:
-    chans = block.channels
-    if block.fill[FILL_DROPPED] and hasattr(log, "dropped"):
-        log.dropped += int(block.fill[FILL_DROPPED])
     try:
-        for ch, t, vals in block.items():
-            c = chans[ch]
-            if c is None or isinstance(c, str):
-                log.write_row(np.asarray(vals), t, c)
-            else:
-                log.write_record(c, vals, t)
+        write_entries(log, block)
     finally:
         block.clear()
+
+
+def write_entries(sink, block: LogBlock) -> None:
+    """Write ``block``'s entries to ``sink`` in their order, one ``write_row`` (a row
+    channel: its topic or None) or ``write_record`` (a record channel) each; the block is left
+    as it is."""
+    chans = block.channels
+    for ch, t, vals in block.items():
+        c = chans[ch]
+        if c is None or isinstance(c, str):
+            sink.write_row(np.asarray(vals), t, c)
+        else:
+            sink.write_record(c, vals, t)
 
 
 def _register_close(logger: McapLogger):

@@ -840,7 +840,10 @@ class ProcessLogger(McapLogger):
         self._next_id = 1
         self._row_channels: dict[tuple[int, str | None], int] = {}
         self._record_frames: dict[int, struct.Struct] = {}
-        self._blocks: dict[int, tuple[LogBlock, int]] = {}  # id(block) -> (block, block channels the writer knows)
+        # id(block) -> (block, its number for the writer, block channels the writer knows); the block
+        # is held, so its id is not reused while it is here; the number is this logger's own (an id
+        # cut to the frame's 32 bits could coincide for two blocks)
+        self._blocks: dict[int, tuple[LogBlock, int, int]] = {}
         self.queue_max_bytes = 0  # the largest queue seen [bytes]
         self.pipe_error: str | None = None
         self._init_common(station, flush_interval_s)
@@ -967,19 +970,18 @@ class ProcessLogger(McapLogger):
                 raise ValueError(f"log file {self.path} is closed")
             self.dropped += int(fill[FILL_DROPPED])
             if n:
-                bid = id(block)
-                known = self._blocks.get(bid, (block, 0))[1]
+                _, bid, known = self._blocks.get(id(block), (block, len(self._blocks) + 1, 0))
                 ok = True
                 if known < len(block.channels):  # destinations new since the last hand-off: tell the writer
                     dests = [self._block_dest(c) for c in block.channels[known:]]
-                    ok = self._send(("block", bid & 0xFFFFFFFF, known, dests), True)
+                    ok = self._send(("block", bid, known, dests), True)
                     if ok:
-                        self._blocks[bid] = (block, len(block.channels))
+                        self._blocks[id(block)] = (block, bid, len(block.channels))
                     else:
                         self.dropped -= 1  # not a message: the block's entries are counted below
                 used = int(fill[FILL_USED])
                 body = block.buf[:used].tobytes()
-                if ok and self._enqueue(BLOCK_FRAME.pack(BLOCK_FRAME.size - 4 + len(body), OP_BLOCK, bid & 0xFFFFFFFF) + body):
+                if ok and self._enqueue(BLOCK_FRAME.pack(BLOCK_FRAME.size - 4 + len(body), OP_BLOCK, bid) + body):
                     self.messages += n
                 else:
                     self.dropped += n - (1 if ok else 0)  # _enqueue counted one

@@ -539,8 +539,6 @@ class LogBlock:
     give the ids of the other destinations.
     """
 
-    ROW = 0
-
     def __init__(self, slots: int = LOG_BLOCK_SLOTS) -> None:
         if not LOG_BLOCK_MIN_SLOTS <= slots <= LOG_BLOCK_MAX_SLOTS:
             raise ValueError(f"log block of {slots} slots not in {LOG_BLOCK_MIN_SLOTS}..{LOG_BLOCK_MAX_SLOTS}")

@@ -30,7 +30,6 @@ from __future__ import annotations
 import hashlib
 import hmac
 import json
-import math
 import os
 import secrets
 import stat
@@ -747,13 +746,11 @@ class Data:
         return cls(decode_rows(payload))
 
 
-_F64 = [struct.Struct(f"<{n}d") for n in range(MSG_LEN + 1)]  # n little-endian float64
+_F64 = struct.Struct("<d")  # one little-endian float64 (an error message's value)
 _WIRE_F64 = np.dtype("<f8")  # decoded rows: the wire's byte order (native float64 on little-endian hosts)
 _zeros = np.zeros
 _frombuffer = np.frombuffer
 _U8 = np.dtype(np.uint8)
-_ROW_BYTES = 8 * MSG_LEN
-_isfinite = math.isfinite
 _FLOAT64 = np.dtype(np.float64)
 
 
@@ -870,9 +867,9 @@ def _decode_error(payload: bytes, err: int) -> DecodeError:
     if code == DEC_FIELDS_TRUNCATED:
         return _malformed(f"DATA: row {i} fields truncated at byte {size}")
     if code == DEC_NON_FINITE:
-        return _malformed(f"DATA: row {i} field {j} is non-finite ({_F64[1].unpack_from(payload, off)[0]})")
+        return _malformed(f"DATA: row {i} field {j} is non-finite ({_F64.unpack_from(payload, off)[0]})")
     if code == DEC_SEQ:
-        seq = _F64[1].unpack_from(payload, off)[0]
+        seq = _F64.unpack_from(payload, off)[0]
         return _malformed(f"DATA: row {i} sequence number {seq} is not an integer in 0..2^53")
     return _malformed(f"DATA: {size - off} trailing bytes")
 

@@ -212,7 +212,7 @@ class OpRuntime:
         self._h, arrays = T.make_op_tick(self.station, side, self.tally, self.model, self.recorder, self.f_max_n,
                                          self._block, trace_ch)
         self._tick_flags = T.IN_SIM if self._sim_device else 0
-        self._xin, self._ctr, self._out, self._trace_row = arrays.xin, arrays.ctr, arrays.out, arrays.trace
+        self._xin, self._ctr, self._out = arrays.xin, arrays.ctr, arrays.out
         self._out1 = self.station.outbox[:1]  # the usual one command, without a slice per tick
         # a device without a button of its own (the default method) is not asked at every tick
         self._has_button = type(self.device).arm_pressed is not HapticDevice.arm_pressed

@@ -234,7 +234,7 @@ class TopRuntime:
         """The tick kernel's handle of the current station (and simulated world)."""
         self._sim_world = self.robot.world if self._sim_inline else None
         old = getattr(self, "_io", None)
-        self._tt, self._io, self._trace_row = TT.top_tick_handle(self.station, self._sim_world, self._block, self._log_ch)
+        self._tt, self._io, _ = TT.top_tick_handle(self.station, self._sim_world, self._block, self._log_ch)
         self._io[TT.IO_OW_BUCKET_S] = self.clock_est.bucket_s
         if old is not None:  # the clock samples carry over (a new session resets them after this)
             self._io[TT.IO_OW_PENDING:TT.IO_OW_BUCKET_MIN + 1] = old[TT.IO_OW_PENDING:TT.IO_OW_BUCKET_MIN + 1]

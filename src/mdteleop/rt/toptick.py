@@ -58,7 +58,6 @@ FLAG_FAULT = 1  # a non-finite slave position, velocity or force reading: zero f
 FLAG_STATUS = 2  # the station's status changed
 FLAG_CONTACT = 4  # in_contact changed
 FLAG_STALL = 8  # the station counted a stall of this process's loop
-FLAG_MODEL_OUT = 16  # a stiffness or plane update is among the outgoing rows (always logged)
 FLAG_RANGES = 32  # logged tick: some distance sensor has a finite reading
 FLAG_COUNTS = 64  # io holds nonzero counts (unexpected rows, arm flags ignored, rows dropped)
 FLAG_LOG_FULL = 128  # the log block is more than half full: hand it to the logger now
@@ -256,12 +255,9 @@ def _station_part(h, rows: np.ndarray, take: bool, arm_ok: bool, check_fault: bo
     out = h.outbox
     kept = keep_finite_rows(out, n_out)
     logging = h.log_ch[LOG_ON] != 0
-    model = False
     for i in range(kept):
         typ = out[i, M.F_TYPE]
         is_model = typ == M.MSG_STIFFNESS or typ == M.MSG_PLANE
-        if is_model:
-            model = True
         if logging and (decim or is_model):  # every row of a logged tick, model updates always
             log_row(h.log_buf, h.log_ibuf, h.log_fill, 0, t_ns, out[i])
     io[IO_NON_FINITE] = n_out - kept
@@ -275,8 +271,6 @@ def _station_part(h, rows: np.ndarray, take: bool, arm_ok: bool, check_fault: bo
         flags |= FLAG_CONTACT
     if s.n_stalls != stalls:
         flags |= FLAG_STALL
-    if model:
-        flags |= FLAG_MODEL_OUT
     if clock:
         flags |= FLAG_CLOCK
     if io[IO_UNEXPECTED] != 0.0 or io[IO_ARM_IGNORED] != 0.0 or io[IO_NON_FINITE] != 0.0 or io[IO_INBOX_DROPPED] != 0.0:

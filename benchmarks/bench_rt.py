@@ -159,9 +159,9 @@ class _Logged:
             time.sleep(0.0002)
         self.k0 = 300
         self.rate_hz = sc.rate_hz
-        self.cost_ns = {"OP": [], "TOP": []}
+        # (wall, thread CPU, link) [ns] per tick, as _timed records them (link 0 without --split)
+        self.cost_ns: dict[str, list[tuple[int, int, int]]] = {"OP": [], "TOP": []}
         self.link_ns = {"OP": [0], "TOP": [0]}  # link time of the current tick [ns] (with --split)
-        self.link_cost_ns: dict[str, list[int]] = {"OP": [], "TOP": []}
         if self.split:
             for name, rt in (("OP", self.op), ("TOP", self.top)):
                 self._time_link(rt.link, self.link_ns[name])
@@ -189,28 +189,18 @@ class _Logged:
         b, cb = clock(), cpu()
         keep = self.op.tick(t, k + self.k0)
         c, cc = clock(), cpu()
-        self.cost_ns["TOP"].append((b - a, cb - ca))
-        self.cost_ns["OP"].append((c - b, cc - cb))
-        if self.split:
-            for name, acc in self.link_ns.items():
-                self.link_cost_ns[name].append(acc[0])
-                acc[0] = 0
+        tl, ol = self.link_ns["TOP"], self.link_ns["OP"]
+        self.cost_ns["TOP"].append((b - a, cb - ca, tl[0]))
+        self.cost_ns["OP"].append((c - b, cc - cb, ol[0]))
+        tl[0] = ol[0] = 0
         return keep
 
     def report(self) -> None:
         # wall time, and the thread's CPU time (what the tick itself consumed: on a shared machine
         # the wall time also holds the time the thread waited for a core)
         for name, c in self.cost_ns.items():
-            a = np.asarray(c[20:], dtype=np.float64).reshape(-1, 2) * 1e-3
-            if a.size:
-                w, u = a[:, 0], a[:, 1]
-                print(f"  {name:3s} tick cost [us]  wall p50 {np.percentile(w, 50):8.2f}  p99 {np.percentile(w, 99):8.2f}  "
-                      f"max {w.max():9.1f};  CPU p50 {np.percentile(u, 50):8.2f}  p99 {np.percentile(u, 99):8.2f}")
-                if self.link_cost_ns[name]:  # the same ticks: link (service + send_rows) and the rest
-                    lk = np.asarray(self.link_cost_ns[name][20:], dtype=np.float64) * 1e-3
-                    rest = w - lk
-                    print(f"      of which link p50 {np.percentile(lk, 50):8.2f} mean {lk.mean():8.2f};  non-link "
-                          f"p50 {np.percentile(rest, 50):8.2f} mean {rest.mean():8.2f}  p99 {np.percentile(rest, 99):8.2f}")
+            if len(c) > 20:
+                print(_cost_lines(name, np.asarray(c[20:], dtype=np.int64)))
         for lg in self.logs:
             lg.close()
         print(f"  log messages: TOP {self.logs[0].messages}, OP {self.logs[1].messages}; dropped "
@@ -275,7 +265,8 @@ class _OwnProcesses:
 
 
 def _cost_lines(name: str, cost: np.ndarray) -> str:
-    """The tick cost line(s) of :func:`_timed`'s triples [ns], as ``_Logged.report`` prints them."""
+    """The tick cost line(s) of (wall, thread CPU, link) triples [ns] (:func:`_timed`'s and
+    ``_Logged``'s): wall and CPU percentiles, and with ``--split`` the link and non-link parts."""
     a = cost.reshape(-1, 3) * 1e-3
     w, u, lk = a[:, 0], a[:, 1], a[:, 2]
     text = (f"  {name:3s} tick cost [us]  wall p50 {np.percentile(w, 50):8.2f}  p99 {np.percentile(w, 99):8.2f}  "

@@ -116,10 +116,7 @@ def compiled_stations():
     """Compile (or load from numba's disk cache) the station and simulated-side code once,
     before any wall-clock test: a first call compiling inside a timed loop or a connect
     window would look like a stall of tens of seconds."""
-    from mdteleop.config import Scenario
-    from mdteleop.rt.common import warm_up_stations
-
-    warm_up_stations(Scenario(), op=True, top=True)
+    _warm_stations()
 
 
 @pytest.fixture(scope="module")

@@ -742,9 +742,9 @@ LOG_QUEUE_DEFAULT_BYTES = 16 << 20  # the default bound of a ProcessLogger's que
 LOG_QUEUE_MIN_BYTES = 1 << 20  # [bytes]
 LOG_QUEUE_MAX_BYTES = 1 << 30  # the largest queue a ProcessLogger accepts [bytes]
 LOG_RESERVE_BYTES = 1 << 18  # [bytes] beyond a ProcessLogger's queue bound, for its end-of-run records only
-TOPIC_TRIAL_RESULT = "/metrics/trial"  # the OP's whole result (rt.common.TOPIC_TRIAL)
+TOPIC_TRIAL = "/metrics/trial"  # the OP's whole result (rt.op)
 # written once, at the end of a run, and what a run is judged by: they use the reserve
-END_OF_RUN_TOPICS = frozenset({TOPIC_RT_STATS, TOPIC_METRICS, TOPIC_TRIAL_RESULT})
+END_OF_RUN_TOPICS = frozenset({TOPIC_RT_STATS, TOPIC_METRICS, TOPIC_TRIAL})
 
 
 class ProcessLogger(McapLogger):

@@ -31,7 +31,6 @@ from mdteleop.signals import SignalExit
 Vec3 = tuple[float, float, float]
 
 TOPIC_PROGRESS = "/rt/progress"
-TOPIC_TRIAL = "/metrics/trial"
 
 PROGRESS_SCHEMA = {
     "title": "mdteleop.LoopProgress",

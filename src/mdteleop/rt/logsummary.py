@@ -31,12 +31,13 @@ from mdteleop.net.mcaplog import (
     TOPIC_METRICS,
     TOPIC_RT_STATS,
     TOPIC_STIFFNESS,
+    TOPIC_TRIAL,
     dict_to_row,
     is_complete,
     read_mcap,
     read_metadata,
 )
-from mdteleop.rt.common import TOPIC_PROGRESS, TOPIC_TRIAL
+from mdteleop.rt.common import TOPIC_PROGRESS
 from mdteleop.sim import runner as R
 
 # every event kind about the robot's motion state, the link and faults (all but the progress

@@ -45,12 +45,11 @@ import numpy as np
 from mdteleop import __version__
 from mdteleop.config import Scenario
 from mdteleop.net.link import Link
-from mdteleop.net.mcaplog import LogBlock, McapLogger, RecordChannel, write_block
+from mdteleop.net.mcaplog import TOPIC_TRIAL, LogBlock, McapLogger, RecordChannel, write_block
 from mdteleop.net.udp import UdpEndpoint, parse_hostport
 from mdteleop.rt import optick as T
 from mdteleop.rt.common import (
     LOG_HANDOFF_TICKS,
-    TOPIC_TRIAL,
     TRIAL_SCHEMA,
     LogWatch,
     LoopDriver,
